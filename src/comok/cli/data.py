@@ -7,6 +7,7 @@ import json
 from pathlib import Path
 from typing import Any
 
+from comok.data.schema import SAMPLING
 from comok.errors import InvalidInputError
 from comok.tasks import TASK_NAMES
 
@@ -29,7 +30,9 @@ def register_generate(sub: Any) -> None:
     p.add_argument("--shard", default="0/1", help="I/N: make only part I of N of the job (default 0/1)")
     p.add_argument("--seed", type=int, default=0, help="base seed: sample i uses scene seed SEED + i (default 0)")
     p.add_argument("--points", type=int, default=4096, help="points per sample (default 4096)")
-    p.add_argument("--sampling", choices=("fps", "random"), default="fps", help="cloud resampling (default fps)")
+    p.add_argument(
+        "--sampling", choices=SAMPLING, default="focus", help="cloud resampling (default focus: table capped at 25%%)"
+    )
     p.add_argument("--shard-size", type=int, default=64, help="samples per stored shard (default 64)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(run=run_generate)

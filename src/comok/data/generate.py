@@ -52,6 +52,8 @@ from comok.fileio import atomic_write_bytes
 from comok.tasks import TASK_NAMES, check_task_name
 
 DEFAULT_PRODUCER = "comok.data.generate:scene_producer"
+SUPPORT = "table"
+"""Instance name of the support surface that ``"focus"`` sampling thins out."""
 
 
 class GenerationError(ComokError):
@@ -96,7 +98,10 @@ def build_record(
     wrap it with its labels as a :class:`SampleRecord`."""
     seed = scene_seed(base_seed, index)
     rng = np.random.default_rng([seed, task_index(task), SPLITS.index(split)])
-    keep = resample_indices(len(sample.points), num_points, rng, sampling, sample.points)
+    support = None
+    if SUPPORT in sample.names:
+        support = np.asarray(sample.instance) == sample.names.index(SUPPORT)
+    keep = resample_indices(len(sample.points), num_points, rng, sampling, sample.points, support)
     return SampleRecord(
         points=np.asarray(sample.points, np.float32)[keep],
         instance=np.asarray(sample.instance, np.int32)[keep],
@@ -125,7 +130,8 @@ class GenerateConfig:
         task: A task name or ``"all"``; split: ``"train"`` or ``"heldout"``.
         num: Samples per task (stream indices ``0 .. num - 1``); out: dataset folder.
         workers: Processes (``1`` = in this process); shard: ``(i, n)``, this machine's part.
-        seed: Base seed; num_points: points per sample; sampling: ``"fps"`` or ``"random"``.
+        seed: Base seed; num_points: points per sample; sampling: ``"focus"`` (default), ``"fps"`` or ``"random"``
+            (:func:`~comok.data.schema.resample_indices`).
         shard_size: Samples per stored shard (the unit of atomic writes and of ``--shard``).
         producer: ``"module:function"`` with signature ``(task, split, seed) -> SceneSample``.
         progress: Show a progress bar.
@@ -139,7 +145,7 @@ class GenerateConfig:
     shard: tuple[int, int] = (0, 1)
     seed: int = 0
     num_points: int = 4096
-    sampling: str = "fps"
+    sampling: str = "focus"
     shard_size: int = 64
     producer: str = DEFAULT_PRODUCER
     progress: bool = True

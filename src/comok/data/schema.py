@@ -24,7 +24,7 @@ from comok.action import GRIPPER, ActionChain, Stage
 from comok.errors import InvalidInputError
 from comok.tasks import TASK_NAMES, check_task_name
 
-GENERATOR_VERSION = "comok.data/1"
+GENERATOR_VERSION = "comok.data/2"
 """Written into every sample; bump it when generation changes what a seed produces."""
 SPLITS: tuple[str, ...] = ("train", "heldout")
 NO_INSTANCE = -1
@@ -319,8 +319,10 @@ def task_index(task: str) -> int:
 
 
 # ---- fixed-size clouds --------------------------------------------------------------------------
-SAMPLING: tuple[str, ...] = ("fps", "random")
+SAMPLING: tuple[str, ...] = ("focus", "fps", "random")
 """Ways to resample an observed cloud to the fixed point count (see :func:`resample_indices`)."""
+SUPPORT_SHARE = 0.25
+"""``"focus"`` sampling: the largest share of the fixed count spent on the support surface (the table)."""
 
 
 def farthest_point_indices(points: NDArray[np.float32], m: int, rng: np.random.Generator) -> NDArray[np.int64]:
@@ -340,15 +342,32 @@ def farthest_point_indices(points: NDArray[np.float32], m: int, rng: np.random.G
     return out
 
 
-def resample_indices(n: int, m: int, rng: np.random.Generator, method: str, points: Any = None) -> NDArray[np.int64]:
+def resample_indices(
+    n: int, m: int, rng: np.random.Generator, method: str, points: Any = None, support: Any = None
+) -> NDArray[np.int64]:
     """Indices ``(m,)`` of a fixed-size subset of ``n`` points. With ``n >= m``: farthest-point
-    (``"fps"``, from ``4 m`` random candidates) or uniform without replacement (``"random"``);
-    with ``n < m``: all points, then uniform draws with replacement to fill up."""
+    (``"fps"``, from ``4 m`` random candidates), uniform without replacement (``"random"``) or
+    ``"focus"``: farthest-point sampling in which the points of the boolean ``support`` mask
+    ``(n,)`` (the table, which otherwise takes most of a tabletop cloud) get at most
+    :data:`SUPPORT_SHARE` of the count and the objects the rest (all of them when they have fewer
+    points; the support then fills up). With ``n < m``: all points, then uniform draws with
+    replacement to fill up."""
     if n == 0:
         raise InvalidInputError("points", "the scene's cloud is empty", "check the cameras see the workspace")
     if n < m:
         return np.concatenate([rng.permutation(n), rng.integers(0, n, m - n)])
     if method == "random":
         return np.sort(rng.choice(n, m, replace=False))
+    if method == "focus" and support is not None:
+        on = np.asarray(support, bool)
+        idx_support, idx_objects = np.flatnonzero(on), np.flatnonzero(~on)
+        m_objects = min(len(idx_objects), m - min(len(idx_support), int(SUPPORT_SHARE * m)))
+        m_support = m - m_objects
+        parts = [
+            idx[resample_indices(len(idx), k, rng, "fps", np.asarray(points)[idx])]
+            for idx, k in ((idx_objects, m_objects), (idx_support, m_support))
+            if k > 0
+        ]
+        return np.sort(np.concatenate(parts))
     pool = np.sort(rng.choice(n, min(n, 4 * m), replace=False))
     return np.sort(pool[farthest_point_indices(np.asarray(points)[pool], m, rng)])

@@ -1,0 +1,102 @@
+"""The network's configuration: one typed dataclass, validated on construction, saved as JSON beside
+the weights (``config.json`` of a checkpoint)."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+from typing import Any
+
+from comok.errors import InvalidInputError
+
+TEXT_DIM = 384
+"""Width of the frozen sentence embeddings (all-MiniLM-L6-v2)."""
+
+
+@dataclass(frozen=True)
+class PolicyConfig:
+    """Sizes of the policy network (:class:`comok.policy.model.ComokPolicy`).
+
+    Attributes:
+        width: Token width; heads: attention heads (must divide ``width``).
+        encoder_layers: Self-attention layers over point and text tokens (run once per scene).
+        decoder_layers: Pose-token layers (self-attention, cross-attention, MLP), run at every
+            sampling step.
+        groups_all: Point tokens from farthest-point sampling over the whole cloud.
+        groups_per_region: Point tokens from each stage region (o_manipulated, o_env of every stage):
+            so a small object gets as many tokens as a large one.
+        group_size: Neighbours per point token (kNN within the token's region).
+        group_scale: Local offsets are divided by this [normalised units] before the PointNet.
+        s_max, k_max: Most stages per chain and frames per stage (the pose-token layout is
+            ``s_max x (1 + k_max)``: the affordance, then the frames).
+        fourier_bands: Frequencies of the positional encoding of token centres and noise levels.
+        s_min: Smallest noise level (:class:`comok.policy.diffusion.NoiseSchedule`).
+        stage_attention_mask: Pose tokens of stage ``s`` attend only to the whole-cloud tokens, the
+            text tokens and stage ``s``'s own region tokens (off: every token; the region tokens
+            are told apart by a learned region embedding either way).
+        text_dim: Width of the sentence embeddings.
+    """
+
+    width: int = 128
+    heads: int = 4
+    encoder_layers: int = 2
+    decoder_layers: int = 4
+    mlp_ratio: int = 2
+    groups_all: int = 48
+    groups_per_region: int = 16
+    group_size: int = 24
+    group_scale: float = 0.05
+    s_max: int = 3
+    k_max: int = 3
+    fourier_bands: int = 8
+    s_min: float = 2e-3
+    stage_attention_mask: bool = False
+    text_dim: int = TEXT_DIM
+
+    def __post_init__(self) -> None:
+        positive = (
+            "width",
+            "heads",
+            "encoder_layers",
+            "decoder_layers",
+            "mlp_ratio",
+            "groups_all",
+            "groups_per_region",
+            "group_size",
+            "s_max",
+            "k_max",
+            "fourier_bands",
+            "text_dim",
+        )
+        for key in positive:
+            value = getattr(self, key)
+            if not isinstance(value, int) or isinstance(value, bool) or value < 1:
+                raise InvalidInputError(f"policy.{key}", f"must be an integer >= 1, got {value!r}")
+        if self.width % self.heads:
+            raise InvalidInputError("policy.heads", f"{self.heads} does not divide width {self.width}")
+        if not (math.isfinite(self.group_scale) and self.group_scale > 0):
+            raise InvalidInputError("policy.group_scale", f"must be > 0, got {self.group_scale!r}")
+        if not 0 < self.s_min < 1:
+            raise InvalidInputError("policy.s_min", f"must be in (0, 1), got {self.s_min!r}")
+
+    @property
+    def num_regions(self) -> int:
+        """Region slots: o_manipulated and o_env of each stage."""
+        return 2 * self.s_max
+
+    @property
+    def num_pose_tokens(self) -> int:
+        return self.s_max * (1 + self.k_max)
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> PolicyConfig:
+        """Build from JSON; unknown keys are an error naming the valid ones."""
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(data) - names)
+        if unknown:
+            raise InvalidInputError("policy config", f"unknown keys {unknown}", f"valid keys: {sorted(names)}")
+        return cls(**data)

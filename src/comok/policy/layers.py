@@ -1,0 +1,88 @@
+"""Transformer building blocks: pre-norm attention with boolean masks, MLP, and the two layer kinds
+(encoder self-attention; decoder self-attention + cross-attention)."""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+from torch.nn import functional
+
+
+class Attention(nn.Module):
+    """Multi-head attention; ``allowed`` ``(B, 1 or Lq, Lk)`` bool, True where a query may look."""
+
+    def __init__(self, width: int, heads: int) -> None:
+        super().__init__()
+        self.heads = heads
+        self.q = nn.Linear(width, width)
+        self.kv = nn.Linear(width, 2 * width)
+        self.out = nn.Linear(width, width)
+
+    def keys_values(self, memory: torch.Tensor) -> torch.Tensor:
+        """``(2, B, heads, Lk, W / heads)``: the projected memory (reusable across queries)."""
+        B, Lk, W = memory.shape
+        kv: torch.Tensor = self.kv(memory)
+        return kv.view(B, Lk, 2, self.heads, W // self.heads).permute(2, 0, 3, 1, 4)
+
+    def forward(
+        self, x: torch.Tensor, memory: torch.Tensor | None, allowed: torch.Tensor, kv: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        """``x (B, Lq, W)`` attends to ``memory (B, Lk, W)`` (or its precomputed ``kv``)."""
+        B, Lq, W = x.shape
+        h = self.heads
+        q = self.q(x).view(B, Lq, h, W // h).transpose(1, 2)
+        if kv is None:
+            assert memory is not None
+            kv = self.keys_values(memory)
+        y = functional.scaled_dot_product_attention(q, kv[0], kv[1], attn_mask=allowed[:, None])
+        out: torch.Tensor = self.out(y.transpose(1, 2).reshape(B, Lq, W))
+        return out
+
+
+def mlp(width: int, ratio: int) -> nn.Sequential:
+    return nn.Sequential(nn.Linear(width, ratio * width), nn.GELU(), nn.Linear(ratio * width, width))
+
+
+class EncoderLayer(nn.Module):
+    """Self-attention among scene tokens, then an MLP (pre-norm, residual)."""
+
+    def __init__(self, width: int, heads: int, ratio: int) -> None:
+        super().__init__()
+        self.norm1, self.norm2 = nn.LayerNorm(width), nn.LayerNorm(width)
+        self.attn = Attention(width, heads)
+        self.mlp = mlp(width, ratio)
+
+    def forward(self, x: torch.Tensor, allowed: torch.Tensor) -> torch.Tensor:
+        y = self.norm1(x)
+        x = x + self.attn(y, y, allowed)
+        out: torch.Tensor = x + self.mlp(self.norm2(x))
+        return out
+
+
+class DecoderLayer(nn.Module):
+    """Self-attention among the pose tokens of each chain, cross-attention to the scene tokens, MLP
+    (pre-norm, residual). The ``N`` chains of a scene share one cross-attention call, their tokens
+    flattened into one query sequence, so the scene's keys and values are projected once."""
+
+    def __init__(self, width: int, heads: int, ratio: int) -> None:
+        super().__init__()
+        self.norm1, self.norm2, self.norm3 = nn.LayerNorm(width), nn.LayerNorm(width), nn.LayerNorm(width)
+        self.self_attn = Attention(width, heads)
+        self.cross_attn = Attention(width, heads)
+        self.mlp = mlp(width, ratio)
+
+    def forward(
+        self, x: torch.Tensor, self_allowed: torch.Tensor, kv: torch.Tensor, cross_allowed: torch.Tensor
+    ) -> torch.Tensor:
+        """``x (B, N, L, W)``; ``self_allowed (B, 1, L)``; ``kv`` from :meth:`keys_values` of the
+        scene tokens; ``cross_allowed (B, 1 or N * L, T)``."""
+        B, N, L, W = x.shape
+        y = self.norm1(x).flatten(0, 1)
+        allowed = self_allowed[:, None].expand(B, N, 1, L).flatten(0, 1)
+        x = x + self.self_attn(y, y, allowed).view(B, N, L, W)
+        x = x + self.cross_attn(self.norm2(x).view(B, N * L, W), None, cross_allowed, kv).view(B, N, L, W)
+        out: torch.Tensor = x + self.mlp(self.norm3(x))
+        return out
+
+    def keys_values(self, memory: torch.Tensor) -> torch.Tensor:
+        return self.cross_attn.keys_values(memory)

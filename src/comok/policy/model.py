@@ -1,0 +1,220 @@
+"""The policy network: scene encoder (point + text tokens) and the pose-token denoiser.
+
+Pose-token layout: ``L = s_max * (1 + k_max)`` slots, slot ``s * (1 + k_max) + j`` holds stage
+``s``'s ``T_affordance`` (``j = 0``) or frame ``j - 1`` of its ``T_action_seq``. A slot is real when
+its stage exists, its frame exists, and (for ``j = 0``) the stage is not a gripper stage (a
+gripper's affordance is the TCP, known, not predicted). Padded slots are never attended to and
+carry no loss, so they cannot change a real slot's output.
+
+Interface (``B`` scenes, ``N`` candidates or noise draws per scene):
+
+======================  ===================  ==================================================
+input                   shape                meaning
+======================  ===================  ==================================================
+points                  (B, P, 3) float      cloud, normalised scene units
+point_mask              (B, P) bool          points that exist (padding and invalid returns false)
+manipulated, env        (B, S, P) bool       each stage's o_manipulated / o_env points
+task_text               (B, 384) float       global task sentence embedding
+stage_text              (B, S, 384) float    sub-task sentence embeddings (zeros when padded)
+stage_mask              (B, S) bool          stage exists
+frame_mask              (B, S, K) bool       frame exists
+is_gripper, deformable  (B, S) bool          stage kind
+T (noisy poses)         (B, N, L, 4, 4)      pose tokens in the layout above
+s (noise level)         (B, N)               one level per chain
+output v                (B, N, L, 6)         normalised denoising vector (diffusion module)
+======================  ===================  ==================================================
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, fields, replace
+
+import torch
+from torch import nn
+
+from comok.policy.config import PolicyConfig
+from comok.policy.layers import DecoderLayer, EncoderLayer
+from comok.policy.pointcloud import Grouping, PointTokenizer, fourier_features, make_grouping
+
+
+@dataclass
+class PolicyInputs:
+    """What the network sees of one batch of scenes (shapes in the module docstring)."""
+
+    points: torch.Tensor
+    point_mask: torch.Tensor
+    manipulated: torch.Tensor
+    env: torch.Tensor
+    task_text: torch.Tensor
+    stage_text: torch.Tensor
+    stage_mask: torch.Tensor
+    frame_mask: torch.Tensor
+    is_gripper: torch.Tensor
+    deformable: torch.Tensor
+
+    grouping: Grouping | None = None  # computed by the model when missing
+
+    @property
+    def regions(self) -> torch.Tensor:
+        """``(B, 2 S, P)``: o_manipulated_0, o_env_0, o_manipulated_1, ..."""
+        return torch.stack((self.manipulated, self.env), dim=2).flatten(1, 2)
+
+    def to(self, device: torch.device | str) -> PolicyInputs:
+        return replace(
+            self,
+            **{name: t.to(device) for name, t in self._tensors().items()},
+            grouping=_map_grouping(self.grouping, lambda t: t.to(device)),
+        )
+
+    def index(self, rows: torch.Tensor | slice) -> PolicyInputs:
+        return replace(
+            self,
+            **{name: t[rows] for name, t in self._tensors().items()},
+            grouping=_map_grouping(self.grouping, lambda t: t[rows]),
+        )
+
+    def _tensors(self) -> dict[str, torch.Tensor]:
+        return {f.name: getattr(self, f.name) for f in fields(self) if f.name != "grouping"}
+
+
+def _map_grouping(g: Grouping | None, fn: Callable[[torch.Tensor], torch.Tensor]) -> Grouping | None:
+    return None if g is None else Grouping(**{f.name: fn(getattr(g, f.name)) for f in fields(g)})
+
+
+@dataclass
+class SceneMemory:
+    """The encoder's output, reused for every denoising step of a scene."""
+
+    tokens: torch.Tensor  # (B, T, W)
+    kv: list[torch.Tensor]  # per decoder layer, the projected scene tokens
+    cross_allowed: torch.Tensor  # (B, 1, T) bool, or (B, L, T) with stage attention masks
+    pose_context: torch.Tensor  # (B, L, W)
+    pose_valid: torch.Tensor  # (B, L) bool
+
+
+def pose_valid(
+    cfg: PolicyConfig, stage_mask: torch.Tensor, frame_mask: torch.Tensor, is_gripper: torch.Tensor
+) -> torch.Tensor:
+    """``(B, L)`` real pose slots (see the module docstring)."""
+    aff = stage_mask & ~is_gripper
+    return torch.cat((aff[..., None], frame_mask), dim=-1).flatten(1)
+
+
+def pack_poses(T_affordance: torch.Tensor, T_action_seq: torch.Tensor) -> torch.Tensor:
+    """``(..., S, 4, 4)`` and ``(..., S, K, 4, 4)`` -> pose tokens ``(..., S * (1 + K), 4, 4)``."""
+    both = torch.cat((T_affordance[..., None, :, :], T_action_seq), dim=-3)  # (..., S, 1 + K, 4, 4)
+    return both.flatten(-4, -3)
+
+
+def unpack_poses(T: torch.Tensor, s_max: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Inverse of :func:`pack_poses`."""
+    grid = T.reshape(*T.shape[:-3], s_max, -1, 4, 4)
+    return grid[..., 0, :, :], grid[..., 1:, :, :]
+
+
+def pose_features(T: torch.Tensor) -> torch.Tensor:
+    """``(..., 4, 4) -> (..., 9)``: translation and the first two rotation columns."""
+    R = T[..., :3, :3]
+    return torch.cat((T[..., :3, 3], R[..., :, 0], R[..., :, 1]), dim=-1)
+
+
+class ComokPolicy(nn.Module):
+    """Scene encoder + pose-token denoiser (see the module docstring)."""
+
+    slot_stage: torch.Tensor  # (L,) stage of each pose slot
+    slot_index: torch.Tensor  # (L,) 0 affordance, 1 + j frame j
+
+    def __init__(self, cfg: PolicyConfig) -> None:
+        super().__init__()
+        self.cfg = cfg
+        W = cfg.width
+        self.tokenizer = PointTokenizer(cfg)
+        self.text_proj = nn.Linear(cfg.text_dim, W)
+        self.text_kind = nn.Embedding(2, W)  # 0: global task, 1: sub-task
+        self.encoder = nn.ModuleList(EncoderLayer(W, cfg.heads, cfg.mlp_ratio) for _ in range(cfg.encoder_layers))
+        self.encoder_norm = nn.LayerNorm(W)
+        self.stage_embed = nn.Embedding(cfg.s_max, W)
+        self.slot_embed = nn.Embedding(1 + cfg.k_max, W)
+        self.count_embed = nn.Embedding(1 + cfg.k_max, W)  # frames of the stage
+        self.kind_embed = nn.Embedding(3, W)  # object, gripper, deformable
+        self.stage_text_proj = nn.Linear(cfg.text_dim, W)
+        self.pose_in = nn.Sequential(nn.Linear(9, W), nn.GELU(), nn.Linear(W, W))
+        self.level_in = nn.Sequential(nn.Linear(2 * cfg.fourier_bands, W), nn.GELU(), nn.Linear(W, W))
+        self.decoder = nn.ModuleList(DecoderLayer(W, cfg.heads, cfg.mlp_ratio) for _ in range(cfg.decoder_layers))
+        self.out_norm, self.out = nn.LayerNorm(W), nn.Linear(W, 6)
+        nn.init.zeros_(self.out.weight)  # start as the zero denoiser
+        nn.init.zeros_(self.out.bias)
+        slots = torch.arange(cfg.num_pose_tokens)
+        self.register_buffer("slot_stage", slots // (1 + cfg.k_max), persistent=False)
+        self.register_buffer("slot_index", slots % (1 + cfg.k_max), persistent=False)
+
+    def encode(self, x: PolicyInputs) -> SceneMemory:
+        cfg = self.cfg
+        B = x.points.shape[0]
+        grouping = x.grouping or make_grouping(cfg, x.points, x.point_mask, x.regions)
+        point_tok, point_mask = self.tokenizer(x.points, grouping)
+        kind = torch.tensor([0, 1], device=x.points.device)
+        text_tok = torch.cat((self.text_proj(x.task_text)[:, None], self.text_proj(x.stage_text)), dim=1)
+        text_tok = text_tok + self.text_kind(torch.cat((kind[:1], kind[1:].expand(cfg.s_max))))
+        text_mask = torch.cat((torch.ones(B, 1, dtype=torch.bool, device=x.points.device), x.stage_mask), dim=1)
+        tokens = torch.cat((point_tok, text_tok), dim=1)
+        key_mask = torch.cat((point_mask, text_mask), dim=1)
+        allowed = key_mask[:, None, :]
+        for layer in self.encoder:
+            tokens = layer(tokens, allowed)
+        tokens = self.encoder_norm(tokens)
+
+        # per-slot context: stage, slot, frame count, kind, sub-task text
+        valid = pose_valid(cfg, x.stage_mask, x.frame_mask, x.is_gripper)
+        st, sl = self.slot_stage, self.slot_index
+        counts = x.frame_mask.sum(-1)  # (B, S)
+        kinds = torch.where(x.is_gripper, 1, torch.where(x.deformable, 2, 0))
+        context = (
+            self.stage_embed(st)[None]
+            + self.slot_embed(sl)[None]
+            + self.count_embed(counts[:, st])
+            + self.kind_embed(kinds[:, st])
+            + self.stage_text_proj(x.stage_text[:, st])
+        )
+        cross = key_mask[:, None, :]
+        if cfg.stage_attention_mask:
+            cross = cross & self.stage_allowed(point_tok.shape[1], text_tok.shape[1]).to(cross.device)
+        kv = [layer.keys_values(tokens) for layer in self.decoder if isinstance(layer, DecoderLayer)]
+        return SceneMemory(tokens, kv, cross, context, valid)
+
+    def stage_allowed(self, num_point_tokens: int, num_text_tokens: int) -> torch.Tensor:
+        """``(L, T)``: slot of stage ``s`` may see whole-cloud tokens, text tokens and stage ``s``'s regions."""
+        cfg = self.cfg
+        source = torch.cat(
+            (
+                torch.full((cfg.groups_all,), -1),
+                torch.arange(cfg.num_regions).repeat_interleave(cfg.groups_per_region) // 2,
+                torch.full((num_text_tokens,), -1),
+            )
+        )
+        assert len(source) == num_point_tokens + num_text_tokens
+        return (source[None, :] == -1) | (source[None, :] == self.slot_stage.cpu()[:, None])
+
+    def forward(self, x: PolicyInputs, T: torch.Tensor, s: torch.Tensor) -> torch.Tensor:
+        """Encode and denoise in one call (training; what DDP wraps). Shapes as :meth:`denoise`."""
+        return self.denoise(self.encode(x), T, s)
+
+    def denoise(self, memory: SceneMemory, T: torch.Tensor, s: torch.Tensor) -> torch.Tensor:
+        """``T (B, N, L, 4, 4)``, ``s (B, N)`` -> ``v (B, N, L, 6)``."""
+        N = T.shape[1]
+        level = torch.log(s) / math.log(self.cfg.s_min)  # 1 at s_min, 0 at s = 1
+        h = (
+            self.pose_in(pose_features(T))
+            + self.level_in(fourier_features(level[..., None], self.cfg.fourier_bands))[:, :, None]
+            + memory.pose_context[:, None]
+        )
+        cross = memory.cross_allowed
+        if cross.shape[1] > 1:  # per-slot stage masks: repeat for every chain
+            cross = cross.repeat(1, N, 1)
+        self_allowed = memory.pose_valid[:, None, :]
+        for layer, kv in zip(self.decoder, memory.kv, strict=True):
+            h = layer(h, self_allowed, kv, cross)
+        out: torch.Tensor = self.out(self.out_norm(h))
+        return out

@@ -1,0 +1,147 @@
+"""Point-cloud tokenizer in pure PyTorch: farthest-point sampling, kNN grouping, a small PointNet per
+group and a Fourier encoding of the group centres.
+
+Tokens come from ``1 + R`` sources: the whole cloud (``groups_all`` tokens) and each of the ``R =
+2 s_max`` stage regions, o_manipulated and o_env of every stage (``groups_per_region`` tokens each,
+centres and neighbours taken only among that region's points). A region token carries a learned
+embedding of its slot, so a stage's pose tokens can find its own regions; an empty region (a
+gripper stage's o_manipulated, a padded stage) gives tokens that are masked out of attention.
+
+Points outside ``point_mask`` (padding, invalid returns) take no part anywhere: they are never
+centres or neighbours, so moving them changes nothing.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+
+from comok.policy.config import PolicyConfig
+
+
+def fourier_features(x: torch.Tensor, bands: int) -> torch.Tensor:
+    """``(..., D) -> (..., 2 * D * bands)``: sin/cos of ``x * pi * 2^k``, ``k = 0 .. bands-1``."""
+    freqs = math.pi * 2.0 ** torch.arange(bands, dtype=x.dtype, device=x.device)
+    angles = (x[..., None] * freqs).flatten(-2)
+    return torch.cat((angles.sin(), angles.cos()), dim=-1)
+
+
+def farthest_point_sampling(points: torch.Tensor, valid: torch.Tensor, m: int) -> torch.Tensor:
+    """Indices ``(B, m)`` of greedy farthest-point sampling among the ``valid`` points.
+
+    Args:
+        points: ``(B, P, 3)``; valid: ``(B, P)`` bool.
+
+    Deterministic: starts at the valid point farthest from the valid points' mean. Rows with fewer
+    than ``m`` valid points repeat points; rows with none return index 0 (callers mask them).
+    """
+    B = points.shape[0]
+    x, y, z = (points[..., a].contiguous() for a in range(3))  # (B, P) each: cheaper than (B, P, 3) ops
+    w = valid.to(points.dtype)
+    n = w.sum(1).clamp(min=1.0)
+    mx, my, mz = ((c * w).sum(1, keepdim=True) / n[:, None] for c in (x, y, z))
+    # invalid points carry distance -1, so they are never the argmax while a valid point remains
+    d_mean = (x - mx) ** 2 + (y - my) ** 2 + (z - mz) ** 2
+    current = torch.where(valid, d_mean, torch.full_like(d_mean, -1.0)).argmax(1, keepdim=True)
+    dist = torch.where(valid, torch.full_like(d_mean, math.inf), torch.full_like(d_mean, -1.0))
+    out = torch.empty(B, m, dtype=torch.long, device=points.device)
+    for i in range(m):
+        out[:, i] = current[:, 0]
+        d = (x - x.gather(1, current)) ** 2
+        d += (y - y.gather(1, current)) ** 2
+        d += (z - z.gather(1, current)) ** 2
+        torch.minimum(dist, d, out=dist)
+        current = dist.argmax(1, keepdim=True)
+    return out
+
+
+@dataclass
+class Grouping:
+    """Which points form each token (no gradient; can be computed in DataLoader workers).
+
+    Attributes:
+        centre: ``(B, T)`` point index of each token's centre.
+        neighbours: ``(B, T, k)`` point indices of its kNN group; neighbour_mask ``(B, T, k)``.
+        token_mask: ``(B, T)`` the token exists (its region has points).
+    """
+
+    centre: torch.Tensor
+    neighbours: torch.Tensor
+    neighbour_mask: torch.Tensor
+    token_mask: torch.Tensor
+
+
+@torch.no_grad()
+def make_grouping(cfg: PolicyConfig, points: torch.Tensor, point_mask: torch.Tensor, regions: torch.Tensor) -> Grouping:
+    """Token groups of ``points (B, P, 3)``: ``groups_all`` over the valid points, then
+    ``groups_per_region`` from each region ``regions (B, R, P)``, neighbours within the region."""
+    B, P, _ = points.shape
+    R = regions.shape[1]
+    region_valid = regions & point_mask[:, None, :]
+    k = min(cfg.group_size, P)
+
+    def groups(pts: torch.Tensor, valid: torch.Tensor, m: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        idx = farthest_point_sampling(pts, valid, m)
+        centres = torch.gather(pts, 1, idx[..., None].expand(-1, -1, 3))
+        d = torch.cdist(centres, pts).masked_fill(~valid[:, None, :], math.inf)
+        dist, nb = d.topk(k, dim=-1, largest=False)
+        return idx, nb, torch.isfinite(dist)
+
+    c_all, n_all, m_all = groups(points, point_mask, cfg.groups_all)
+    flat = points[:, None].expand(B, R, P, 3).reshape(B * R, P, 3)
+    c_reg, n_reg, m_reg = groups(flat, region_valid.reshape(B * R, P), cfg.groups_per_region)
+    g = cfg.groups_per_region
+    token_mask = torch.cat(
+        (point_mask.any(-1, keepdim=True).expand(B, cfg.groups_all), region_valid.any(-1).repeat_interleave(g, dim=1)),
+        dim=1,
+    )
+    return Grouping(
+        centre=torch.cat((c_all, c_reg.reshape(B, R * g)), dim=1),
+        neighbours=torch.cat((n_all, n_reg.reshape(B, R * g, k)), dim=1),
+        neighbour_mask=torch.cat((m_all, m_reg.reshape(B, R * g, k)), dim=1),
+        token_mask=token_mask,
+    )
+
+
+class PointTokenizer(nn.Module):
+    """``(points (B, P, 3), grouping) -> (tokens (B, T, width), token_mask (B, T))``.
+
+    ``T = groups_all + R * groups_per_region``; points in normalised scene units.
+    """
+
+    def __init__(self, cfg: PolicyConfig) -> None:
+        super().__init__()
+        self.cfg = cfg
+        hidden = cfg.width
+        self.local = nn.Sequential(nn.Linear(3, 32), nn.GELU(), nn.Linear(32, 64), nn.GELU())
+        self.pooled = nn.Sequential(nn.Linear(2 * 64, hidden), nn.GELU(), nn.Linear(hidden, cfg.width))
+        self.position = nn.Linear(2 * 3 * cfg.fourier_bands, cfg.width)
+        self.source = nn.Embedding(1 + cfg.num_regions, cfg.width)  # 0: whole cloud, 1 + r: region r
+
+    def forward(self, points: torch.Tensor, grouping: Grouping) -> tuple[torch.Tensor, torch.Tensor]:
+        cfg = self.cfg
+        B, T, k = grouping.neighbours.shape
+        centres = torch.gather(points, 1, grouping.centre[..., None].expand(-1, -1, 3))
+        nb = torch.gather(points, 1, grouping.neighbours.reshape(B, T * k, 1).expand(-1, -1, 3)).view(B, T, k, 3)
+        h = self.local((nb - centres[:, :, None]) / cfg.group_scale)  # (B, T, k, 64)
+        nmask = grouping.neighbour_mask[..., None]
+        h_max = h.masked_fill(~nmask, torch.finfo(h.dtype).min).amax(2)
+        # a token of an empty region has no neighbours: zeros, not -inf (masked later, but a NaN
+        # value would still poison attention as 0 * NaN)
+        h_max = torch.where(nmask.any(2), h_max, torch.zeros_like(h_max))
+        h_mean = (h * nmask).sum(2) / nmask.sum(2).clamp(min=1)
+        source = torch.cat(
+            (
+                torch.zeros(cfg.groups_all, dtype=torch.long),
+                torch.arange(1, cfg.num_regions + 1).repeat_interleave(cfg.groups_per_region),
+            )
+        ).to(points.device)
+        tokens = (
+            self.pooled(torch.cat((h_max, h_mean), dim=-1))
+            + self.position(fourier_features(centres, cfg.fourier_bands))
+            + self.source(source)[None]
+        )
+        return tokens, grouping.token_mask

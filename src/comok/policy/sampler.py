@@ -1,0 +1,101 @@
+"""Sampling candidate chains from the policy, and ranking them.
+
+For each scene the encoder runs once; then ``num_candidates`` chains are drawn in one batch by the
+annealed reverse process of :func:`comok.policy.diffusion.sample` over the scene's *real* pose
+slots only (padded slots are dropped, which changes nothing because nothing attends to them and
+halves the work for two-stage chains).
+
+Ranking score (higher is better): the negative denoising error of the candidate, re-noised at the
+small levels ``rank_levels`` with fixed noise and denoised in one network call each. The denoising
+error at small noise is the score-matching term of the chain's log-likelihood, so candidates in
+the middle of a mode score higher than those between modes or at its fringe.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+import torch
+
+from comok.errors import InvalidInputError
+from comok.policy.diffusion import NoiseSchedule, add_noise, sample
+from comok.policy.model import ComokPolicy, PolicyInputs, SceneMemory
+
+
+@dataclass(frozen=True)
+class SamplerConfig:
+    """Attributes: num_candidates per scene; steps of the reverse process (network calls); eta: 0
+    deterministic, up to 1 fresh noise per step; rank_levels: noise levels of the ranking score."""
+
+    num_candidates: int = 32
+    steps: int = 12
+    eta: float = 0.0
+    rank_levels: tuple[float, ...] = (0.01, 0.03)
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.num_candidates, int) or self.num_candidates < 1:
+            raise InvalidInputError("num_candidates", f"must be an integer >= 1, got {self.num_candidates!r}")
+        if not isinstance(self.steps, int) or self.steps < 1:
+            raise InvalidInputError("steps", f"must be an integer >= 1, got {self.steps!r}")
+        if not 0.0 <= self.eta <= 1.0:
+            raise InvalidInputError("eta", f"must be in [0, 1], got {self.eta!r}")
+        if any(not 0 < s <= 1 for s in self.rank_levels):
+            raise InvalidInputError("rank_levels", f"must be in (0, 1], got {self.rank_levels!r}")
+
+
+def select_slots(memory: SceneMemory, slots: torch.Tensor) -> SceneMemory:
+    """The memory restricted to pose slots ``slots (L',)``."""
+    cross = memory.cross_allowed
+    if cross.shape[1] > 1:
+        cross = cross[:, slots]
+    return replace(
+        memory, cross_allowed=cross, pose_context=memory.pose_context[:, slots], pose_valid=memory.pose_valid[:, slots]
+    )
+
+
+@torch.no_grad()
+def sample_candidates(
+    model: ComokPolicy,
+    inputs: PolicyInputs,
+    cfg: SamplerConfig | None = None,
+    generator: torch.Generator | None = None,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Candidate pose tokens ``(B, N, L, 4, 4)`` (normalised scene units; padded slots identity)
+    and ranking scores ``(B, N)``."""
+    cfg = cfg or SamplerConfig()
+    model.eval()
+    schedule = NoiseSchedule(s_min=model.cfg.s_min)
+    memory = model.encode(inputs)
+    B, L = memory.pose_valid.shape
+    slots = memory.pose_valid.any(0).nonzero().flatten()
+    compact = select_slots(memory, slots)
+    N = cfg.num_candidates
+
+    def denoiser(T: torch.Tensor, s: torch.Tensor) -> torch.Tensor:
+        return model.denoise(compact, T, s[..., 0])
+
+    T_real = sample(denoiser, (B, N, len(slots)), schedule, cfg.steps, cfg.eta, generator)
+    score = ranking_score(model, compact, T_real, schedule, cfg.rank_levels, generator)
+    T = torch.eye(4).expand(B, N, L, 4, 4).clone()
+    T[:, :, slots] = T_real
+    return T, score
+
+
+def ranking_score(
+    model: ComokPolicy,
+    memory: SceneMemory,
+    T: torch.Tensor,
+    schedule: NoiseSchedule,
+    levels: tuple[float, ...],
+    generator: torch.Generator | None = None,
+) -> torch.Tensor:
+    """``-mean`` squared denoising error of ``T (B, N, L', 4, 4)`` over real slots and ``levels``. ``(B, N)``."""
+    B, N, L = T.shape[:3]
+    w = memory.pose_valid[:, None, :, None].to(T.dtype)
+    total = torch.zeros(B, N)
+    for level in levels:
+        s = torch.full((B, N), level)
+        T_s, target = add_noise(T, s[..., None].expand(B, N, L), schedule, generator)
+        err = (model.denoise(memory, T_s, s) - target) ** 2
+        total += (err * w).sum((-1, -2)) / (6 * w.sum((-1, -2))).clamp(min=1.0)
+    return -total / max(len(levels), 1)
