@@ -53,7 +53,7 @@ def test_samples_follow_the_seed_derivation(reference: Path) -> None:
         record = store.record(i)
         assert (record.index, record.seed) == (i, 100 + i)
         direct = build_record(synthetic_producer("mug_on_rack", "train", 100 + i), "mug_on_rack", "train", 100, i,
-                              128, "fps")  # fmt: skip
+                              128, "focus")  # fmt: skip
         assert np.array_equal(record.points, direct.points) and len(record.chains) == len(direct.chains)
     assert not list((reference / STAGING).rglob("*.npz"))  # staged samples are removed once written
 
@@ -131,6 +131,23 @@ def test_resampling_is_fixed_size_and_seeded() -> None:
         assert np.array_equal(a, b) and len(set(a.tolist())) == 64
     few = resample_indices(10, 64, np.random.default_rng(1), "fps", pts[:10])
     assert len(few) == 64 and set(few.tolist()) == set(range(10))
+
+
+def test_focus_sampling_caps_the_support_and_keeps_small_objects() -> None:
+    rng = np.random.default_rng(0)
+    table = np.c_[rng.uniform(-0.5, 0.5, (9000, 2)), np.zeros(9000)].astype(np.float32)
+    mug = (rng.normal(size=(300, 3)) * 0.03 + (0.1, 0.0, 0.05)).astype(np.float32)
+    pts = np.concatenate([table, mug])
+    support = np.arange(len(pts)) < len(table)
+    idx = resample_indices(len(pts), 1024, np.random.default_rng(1), "focus", pts, support)
+    assert len(idx) == 1024 and len(set(idx.tolist())) == 1024
+    assert int((~support[idx]).sum()) == 300  # every object point kept, the table fills up
+    many = np.concatenate([table[:2000], np.tile(mug, (10, 1)) + rng.normal(size=(3000, 3)).astype(np.float32) * 1e-3])
+    sup2 = np.arange(len(many)) < 2000
+    idx2 = resample_indices(len(many), 1024, np.random.default_rng(1), "focus", many, sup2)
+    assert int(sup2[idx2].sum()) == 256  # the table gets exactly its 25% share
+    again = resample_indices(len(many), 1024, np.random.default_rng(1), "focus", many, sup2)
+    assert np.array_equal(idx2, again)
 
 
 def parser() -> argparse.ArgumentParser:

@@ -17,6 +17,10 @@ Each finished sample is first written to ``DIR/.staging/<stream>/<index>.npz`` (
 shard's samples are all staged the shard is written (atomically) and its staged files removed. An
 interrupted run therefore resumes with nothing lost or duplicated: complete shards are skipped,
 staged samples are reused, only the rest is computed.
+
+Per-object work (physics-checked grasp sets) is cached in ``DIR/.cache/grasps`` for the run
+(:data:`GRASP_CACHE`; workers inherit it) unless ``$COMOK_CACHE_DIR`` names another folder, see
+:mod:`comok.worlds.tasks.cache`.
 """
 
 from __future__ import annotations
@@ -29,6 +33,7 @@ import math
 import os
 import time
 from collections.abc import Callable
+from contextlib import AbstractContextManager, nullcontext
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -54,6 +59,8 @@ from comok.tasks import TASK_NAMES, check_task_name
 DEFAULT_PRODUCER = "comok.data.generate:scene_producer"
 SUPPORT = "table"
 """Instance name of the support surface that ``"focus"`` sampling thins out."""
+GRASP_CACHE = Path(".cache") / "grasps"
+"""Folder (relative to the dataset) of the per-object grasp cache when ``$COMOK_CACHE_DIR`` is unset."""
 
 
 class GenerationError(ComokError):
@@ -324,9 +331,20 @@ def generate(
             "out", f"another job is writing to {cfg.out}", "wait for it or use another --out"
         ) from None
     try:
-        return _run(cfg, store, start_time)
+        with _grasp_cache(cfg.out):
+            return _run(cfg, store, start_time)
     finally:
         lock.close()
+
+
+def _grasp_cache(out: Path) -> AbstractContextManager[object]:
+    """Point the on-disk grasp cache at ``out/.cache/grasps`` for the run (set before any worker
+    starts, so they inherit it), unless ``$COMOK_CACHE_DIR`` is already set."""
+    try:
+        from comok.worlds.tasks.cache import ENV, using_cache_dir
+    except ImportError:  # no simulator: nothing to cache
+        return nullcontext()
+    return nullcontext() if os.environ.get(ENV) else using_cache_dir(out.absolute() / GRASP_CACHE)
 
 
 def _run(cfg: GenerateConfig, store: DatasetStore, start_time: float) -> GenerateSummary:

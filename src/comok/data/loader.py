@@ -224,6 +224,12 @@ class ComokDataset(torch.utils.data.Dataset[dict[str, Any]]):
             self._readers[key] = self.stores[store].reader(shard)
         return self._readers[key]
 
+    def meta(self, i: int) -> dict[str, Any]:
+        """The stored metadata of sample ``i`` (task, seed, texts, stages, ...), without reading arrays."""
+        store, shard, pos = self.entries[i]
+        meta: dict[str, Any] = self.stores[store].sample_metas(shard)[pos]
+        return meta
+
     def record(self, i: int) -> SampleRecord:
         store, shard, pos = self.entries[i]
         return self._reader(store, shard).record(pos)

@@ -186,8 +186,8 @@ class Collator:
 def dataset_texts(dataset: ComokDataset) -> list[str]:
     """Every task and sub-task text of the dataset's samples."""
     out: set[str] = set()
-    for store, shard, pos in dataset.entries:
-        meta = dataset.stores[store].sample_metas(shard)[pos]
+    for i in range(len(dataset)):
+        meta = dataset.meta(i)
         out.add(meta["task_text"])
         out.update(meta["label_texts"])
     return sorted(out)

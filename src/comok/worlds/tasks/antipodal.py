@@ -30,6 +30,10 @@ candidate came from):
    through :meth:`~comok.worlds.tasks.grasping.GraspTester.check` (close, lift, shake) in that pose.
    Each passing grasp also gives its twin, turned 180 deg about the approach (the fingers swapped,
    which the symmetric gripper does not notice), when the twin passes the kinematic check.
+
+:func:`verified_grasps` runs this once per instance: cached per process and, when
+``$COMOK_CACHE_DIR`` is set, on disk (:mod:`comok.worlds.tasks.cache`, entries
+:func:`encode_verified` / :func:`decode_verified`).
 """
 
 from __future__ import annotations
@@ -38,6 +42,7 @@ import math
 from collections.abc import Iterable
 from dataclasses import dataclass
 from functools import lru_cache
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -46,6 +51,7 @@ from comok.worlds.assets import Geom, ObjectAsset
 from comok.worlds.gripper import GripperHandles
 from comok.worlds.mj import pose_to_pos_quat, require_mujoco
 from comok.worlds.tasks.base import CheckResult
+from comok.worlds.tasks.cache import Arrays, decode_results, disk_cached, encode_results
 from comok.worlds.tasks.grasping import OBJ, GraspTester, pregrasp_pose
 from comok.worlds.world import OBJECT_GROUP, World
 
@@ -385,9 +391,32 @@ def _kinematic_ok(tester: tuple[GraspTester, GripperProbe], T_obj_tcp: Pose, wid
     return all(probe.gripper_clear(T, opening, (OBJ, "table")) for T in (T_w_tcp, pregrasp_pose(T_w_tcp)))
 
 
+def encode_verified(v: VerifiedGrasps) -> dict[str, NDArray[Any]]:
+    """``v`` as arrays for the disk cache: ``T_obj_tcp``, ``width``, ``tested`` (float64),
+    ``num_candidates`` (0-d int64) and ``results_*`` (:func:`~comok.worlds.tasks.cache.encode_results`)."""
+    return {
+        "T_obj_tcp": np.asarray(v.T_obj_tcp, dtype=np.float64),
+        "width": np.asarray(v.width, dtype=np.float64),
+        "tested": np.asarray(v.tested, dtype=np.float64),
+        "num_candidates": np.array(v.num_candidates, dtype=np.int64),
+        **encode_results(v.results),
+    }
+
+
+def decode_verified(arrays: Arrays) -> VerifiedGrasps:
+    """The exact inverse of :func:`encode_verified`."""
+    T, width, tested = (np.array(arrays[k], dtype=np.float64) for k in ("T_obj_tcp", "width", "tested"))
+    results = decode_results(arrays)
+    if T.shape[1:] != (4, 4) or tested.shape[1:] != (4, 4) or width.shape != T.shape[:1] or len(results) != len(tested):
+        raise ValueError("inconsistent VerifiedGrasps arrays")
+    return VerifiedGrasps(T, width, tested, results, int(arrays["num_candidates"]))
+
+
 @lru_cache(maxsize=256)
+@disk_cached(encode_verified, decode_verified)
 def verified_grasps(family: str, split: str, index: int) -> VerifiedGrasps:
-    """The physics-checked antipodal grasps of instance (family, split, index), cached per process."""
+    """The physics-checked antipodal grasps of instance (family, split, index), cached per process
+    and in ``$COMOK_CACHE_DIR`` when set (:mod:`comok.worlds.tasks.cache`)."""
     from comok.worlds.objects import get_asset
 
     return verify_asset(get_asset(family, split, index))

@@ -2,13 +2,16 @@
 
 A grasp is a TCP pose ``T_obj_tcp`` in the object frame (gripper convention: +z approach, fingers
 close along ±y). Candidates are verified once per object instance in a small world with only the
-table, the object and the floating gripper, so a scene only transforms and filters them.
+table, the object and the floating gripper, so a scene only transforms and filters them. The mug's
+set (:func:`verified_mug_grasps`) is cached per process and, when ``$COMOK_CACHE_DIR`` is set, on
+disk (:mod:`comok.worlds.tasks.cache`).
 """
 
 from __future__ import annotations
 
 import math
 from functools import lru_cache
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -19,6 +22,7 @@ from comok.worlds.assets import ObjectAsset
 from comok.worlds.floating import FloatingExecutor, add_floating_gripper, attach_offset
 from comok.worlds.mj import require_mujoco
 from comok.worlds.tasks.base import CheckResult
+from comok.worlds.tasks.cache import Arrays, decode_results, disk_cached, encode_results
 from comok.worlds.world import World, WorldBuilder
 
 Pose = NDArray[np.float64]
@@ -125,10 +129,12 @@ def _gripper_touches_table(world: World, names: tuple[str, ...]) -> bool:
     return False
 
 
-@lru_cache(maxsize=256)
-def verified_mug_grasps(split: str, index: int) -> tuple[Pose, tuple[CheckResult, ...]]:
+MugGrasps = tuple[Pose, tuple[CheckResult, ...]]
+
+
+def check_mug_grasps(split: str, index: int) -> MugGrasps:
     """Rim grasps of mug (split, index) that pass the physics check, ``(n, 4, 4)`` in the mug
-    frame, and every candidate's check result."""
+    frame, and every candidate's check result (uncached)."""
     from comok.worlds.objects import get_asset
 
     asset = get_asset("mug", split, index)
@@ -137,3 +143,28 @@ def verified_mug_grasps(split: str, index: int) -> tuple[Pose, tuple[CheckResult
     results = tuple(tester.check(T) for T in candidates)
     ok = np.array([r.success for r in results], dtype=bool)
     return candidates[ok], results
+
+
+def encode_mug_grasps(value: MugGrasps) -> dict[str, NDArray[Any]]:
+    """``(poses, results)`` as arrays: ``poses`` float64 ``(n, 4, 4)`` and ``results_*``
+    (:func:`~comok.worlds.tasks.cache.encode_results`)."""
+    poses, results = value
+    return {"poses": np.asarray(poses, dtype=np.float64), **encode_results(results)}
+
+
+def decode_mug_grasps(arrays: Arrays) -> MugGrasps:
+    """The exact inverse of :func:`encode_mug_grasps`."""
+    poses = np.array(arrays["poses"], dtype=np.float64)
+    results = decode_results(arrays)
+    if poses.shape[1:] != (4, 4) or len(poses) != sum(r.success for r in results):
+        raise ValueError("inconsistent mug grasp arrays")
+    return poses, results
+
+
+@lru_cache(maxsize=256)
+@disk_cached(encode_mug_grasps, decode_mug_grasps)
+def verified_mug_grasps(split: str, index: int) -> MugGrasps:
+    """Rim grasps of mug (split, index) that pass the physics check, ``(n, 4, 4)`` in the mug
+    frame, and every candidate's check result; :func:`check_mug_grasps` cached per process and in
+    ``$COMOK_CACHE_DIR`` when set."""
+    return check_mug_grasps(split, index)

@@ -1,0 +1,150 @@
+"""Policy speed and memory: training throughput, sampling latency, peak memory, in one run.
+
+Run: ``.venv/bin/python benchmarks/bench_policy.py [--model DIR] [--threads 2] [--steps 12]``.
+
+- training throughput [samples/s]: optimizer steps (forward, backward, AdamW) of the model on a
+  batch shaped like real data (``--batch`` scenes of 4096 points, a mug-on-rack layout, 4 noise
+  draws each); the token grouping, done by the data workers, is timed separately per sample;
+- sampling latency [ms]: encode the scene once, then 32 candidates of a 2-stage chain (gripper
+  stage with 2 frames, object stage with 3) through ``--steps`` reverse steps plus the ranking
+  passes; median and 90th percentile over ``--repeats`` runs;
+- peak memory: the process's peak resident set size [MiB] (``ru_maxrss``).
+
+Weights: ``--model`` (default: the shipped model when present, else a fresh network of the
+default configuration; speed does not depend on the weights). Writes ``benchmarks/results/policy.json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import resource
+import statistics
+import subprocess
+import time
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from comok.fileio import atomic_write_text
+from comok.policy.config import PolicyConfig
+from comok.policy.diffusion import NoiseSchedule
+from comok.policy.model import ComokPolicy, PolicyInputs
+from comok.policy.objective import denoising_loss
+from comok.policy.pointcloud import make_grouping
+from comok.policy.sampler import SamplerConfig, sample_candidates
+
+RESULTS = Path(__file__).parent / "results" / "policy.json"
+DEFAULT_MODEL = Path(__file__).parents[1] / "src" / "comok" / "policy" / "default"
+
+
+def synthetic_inputs(B: int, P: int, cfg: PolicyConfig, gen: torch.Generator) -> PolicyInputs:
+    """A batch shaped like a mug-on-rack scene: stage 0 gripper (2 frames), stage 1 object (3)."""
+    S, K = cfg.s_max, cfg.k_max
+    points = torch.rand(B, P, 3, generator=gen) * 2 - 1
+    man = torch.zeros(B, S, P, dtype=torch.bool)
+    env = torch.zeros(B, S, P, dtype=torch.bool)
+    man[:, 1, : P // 6] = True  # the mug
+    env[:, 0, : P // 6] = True
+    env[:, 1, P // 6 : P // 2] = True  # the rack
+    frame_mask = torch.zeros(B, S, K, dtype=torch.bool)
+    frame_mask[:, 0, :2] = True
+    frame_mask[:, 1, :3] = True
+    return PolicyInputs(
+        points=points,
+        point_mask=torch.ones(B, P, dtype=torch.bool),
+        manipulated=man,
+        env=env,
+        task_text=torch.randn(B, cfg.text_dim, generator=gen),
+        stage_text=torch.randn(B, S, cfg.text_dim, generator=gen),
+        stage_mask=torch.tensor([True, True] + [False] * (S - 2)).expand(B, S),
+        frame_mask=frame_mask,
+        is_gripper=torch.tensor([True] + [False] * (S - 1)).expand(B, S),
+        deformable=torch.zeros(B, S, dtype=torch.bool),
+    )
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--model", type=Path, default=None, help="model folder (default: shipped model)")
+    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--batch", type=int, default=16)
+    parser.add_argument("--train-steps", type=int, default=10)
+    parser.add_argument("--steps", type=int, default=SamplerConfig().steps, help="sampler steps")
+    parser.add_argument("--candidates", type=int, default=32)
+    parser.add_argument("--repeats", type=int, default=20)
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    gen = torch.Generator().manual_seed(0)
+
+    model_dir = args.model or (DEFAULT_MODEL if (DEFAULT_MODEL / "config.json").is_file() else None)
+    if model_dir is not None:
+        from comok.policy.checkpoint import load_policy
+
+        model = load_policy(model_dir).model
+    else:
+        model = ComokPolicy(PolicyConfig())
+    cfg = model.cfg
+    P = 4096
+
+    # grouping (data-worker side), per sample
+    x = synthetic_inputs(args.batch, P, cfg, gen)
+    start = time.perf_counter()
+    x.grouping = make_grouping(cfg, x.points, x.point_mask, x.regions)
+    grouping_ms = 1000 * (time.perf_counter() - start) / args.batch
+
+    # training throughput
+    model.train()
+    T0 = torch.eye(4).expand(args.batch, cfg.num_pose_tokens, 4, 4).clone()
+    T0[..., :3, 3] = torch.randn(args.batch, cfg.num_pose_tokens, 3, generator=gen) * 0.3
+    opt = torch.optim.AdamW(model.parameters(), lr=1e-4)
+    schedule = NoiseSchedule(s_min=cfg.s_min)
+    times = []
+    for _ in range(args.train_steps + 2):
+        t = time.perf_counter()
+        loss, _ = denoising_loss(model, x, T0, schedule, 4, gen)
+        opt.zero_grad()
+        loss.backward()  # type: ignore[no-untyped-call]
+        opt.step()
+        times.append(time.perf_counter() - t)
+    step_s = statistics.median(times[2:])
+
+    # sampling latency
+    model.eval()
+    one = synthetic_inputs(1, P, cfg, gen)
+    sampler = SamplerConfig(num_candidates=args.candidates, steps=args.steps)
+    lat = []
+    for _ in range(args.repeats + 2):
+        t = time.perf_counter()
+        sample_candidates(model, one, sampler, gen)
+        lat.append(1000 * (time.perf_counter() - t))
+    lat = sorted(lat[2:])
+    commit = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True).stdout.strip()
+    results: dict[str, Any] = {
+        "machine": platform.machine(),
+        "threads": args.threads,
+        "commit": commit,
+        "model": str(model_dir) if model_dir else "fresh default config",
+        "parameters": sum(p.numel() for p in model.parameters()),
+        "train_batch": args.batch,
+        "train_step_s": step_s,
+        "train_samples_per_s": args.batch / step_s,
+        "grouping_ms_per_sample": grouping_ms,
+        "sampling": {
+            "candidates": args.candidates,
+            "steps": args.steps,
+            "network_calls": args.steps + len(sampler.rank_levels) + 1,
+            "median_ms": statistics.median(lat),
+            "p90_ms": lat[int(0.9 * (len(lat) - 1))],
+        },
+        "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+    }
+    print(json.dumps(results, indent=1))
+    RESULTS.parent.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(RESULTS, json.dumps(results, indent=1) + "\n")
+
+
+if __name__ == "__main__":
+    main()

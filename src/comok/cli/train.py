@@ -1,0 +1,82 @@
+"""``comok train`` and ``comok eval actions``: train the policy, evaluate its action distribution."""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+from pathlib import Path
+from typing import Any
+
+from comok.errors import InvalidInputError
+from comok.tasks import TASK_NAMES
+
+
+def register(sub: Any) -> None:
+    p = sub.add_parser("train", help="train the policy on dataset folders (one process, or under torchrun)")
+    p.add_argument("--data", nargs="+", required=True, metavar="DIR", help="dataset folder(s) from comok generate")
+    p.add_argument("--out", required=True, metavar="RUN", help="run folder (checkpoints, metrics, model)")
+    p.add_argument("--config", metavar="JSON", help="config file with sections policy / train / augment")
+    p.add_argument("--steps", type=int, help="override train.steps")
+    p.add_argument("--batch-size", type=int, help="override train.batch_size")
+    p.add_argument("--workers", type=int, help="override train.workers (DataLoader processes)")
+    p.add_argument("--resume", action="store_true", help="continue from the run's latest checkpoint")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(run=run_train)
+
+    e = sub.add_parser("eval", help="evaluate a trained policy")
+    esub = e.add_subparsers(dest="what", metavar="WHAT", required=True)
+    a = esub.add_parser("actions", help="errors / valid ratios of sampled candidates on held-out instances")
+    a.add_argument("--checkpoint", required=True, metavar="RUN", help="run folder, model folder or checkpoint")
+    a.add_argument("--data", nargs="+", required=True, metavar="DIR", help="dataset folder(s) holding the split")
+    a.add_argument("--split", default="heldout", choices=("train", "heldout"))
+    a.add_argument("--tasks", nargs="+", choices=TASK_NAMES, help="default: every task in the data")
+    a.add_argument("--scenes", type=int, default=20, help="scenes per task (default 20)")
+    a.add_argument("--candidates", type=int, default=32, help="candidates per scene (default 32)")
+    a.add_argument("--check", type=int, default=8, help="candidates executed per scene, dense tasks (default 8)")
+    a.add_argument("--steps", type=int, default=12, help="sampler steps (default 12)")
+    a.add_argument("--seed", type=int, default=0)
+    a.add_argument("--no-execute", action="store_true", help="do not execute top candidates of sparse tasks")
+    a.add_argument("--out", metavar="DIR", help="report folder (default RUN/eval-<split>)")
+    a.add_argument("--no-progress", action="store_true")
+    a.set_defaults(run=run_eval)
+
+
+def run_train(args: argparse.Namespace) -> int:
+    from comok.policy.trainer import load_run_config, train
+
+    cfg = load_run_config(args.config)
+    overrides = {
+        k: v
+        for k, v in (("steps", args.steps), ("batch_size", args.batch_size), ("workers", args.workers))
+        if v is not None
+    }
+    if overrides:
+        if args.resume:
+            raise InvalidInputError(
+                "--resume", "takes its config from the checkpoint", "drop --steps/--batch-size/--workers"
+            )
+        cfg = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, **overrides))
+    run = train(args.data, args.out, cfg, resume=args.resume, progress=not args.no_progress)
+    print(f"trained: {run / 'model'} (metrics in {run / 'metrics.jsonl'})")
+    return 0
+
+
+def run_eval(args: argparse.Namespace) -> int:
+    from comok.policy.checkpoint import load_policy
+    from comok.policy.evaluate import EvalConfig, evaluate_actions
+
+    policy = load_policy(args.checkpoint)
+    cfg = EvalConfig(
+        scenes=args.scenes,
+        candidates=args.candidates,
+        check=args.check,
+        steps=args.steps,
+        seed=args.seed,
+        execute_sparse=not args.no_execute,
+    )
+    out = Path(args.out) if args.out else Path(args.checkpoint) / f"eval-{args.split}"
+    report = evaluate_actions(policy, args.data, out, cfg, args.split, args.tasks, progress=not args.no_progress)
+    print((out / "actions.md").read_text("utf-8"))
+    print(json.dumps({t: {k: v for k, v in r.items() if k != "raw"} for t, r in report["tasks"].items()}, indent=1))
+    return 0

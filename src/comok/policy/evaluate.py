@@ -1,0 +1,275 @@
+"""Evaluation of the generated action distribution on held-out instances (``comok eval actions``).
+
+Per task, for each evaluated scene the policy samples ``num_candidates`` chains:
+
+- sparse tasks (mug on rack, cable insertion): every candidate's error to the closest
+  ground-truth chain of the scene's full label set, at the *action*: the last frame of the last
+  stage (the keypoint's goal: handle on the stick, rope end in the slot). Translation [mm] =
+  distance of the frame origins, rotation [deg] = geodesic angle; the closest chain minimises
+  ``t + 0.1 m/rad * angle``. Reported with the *realised* error too: the candidate's object motion
+  ``T_action @ inv(T_affordance)`` applied to the true keypoint (what execution would achieve).
+- dense tasks (grasp, stable placement): the ratio of valid candidates, valid meaning the chain
+  executed in the task world passes its physics success check (grasp: lift and shake; placement:
+  on the table within 1 cm, upright within 15 degrees, touching no obstacle, released, moved). The
+  top-ranked candidate and the next ``check - 1`` in sampling order are executed.
+- mug on rack / cable insertion / pour also get the executed success of the top-ranked candidate
+  when ``execute_sparse`` is set.
+
+Writes ``actions.md`` (table, seed, split, commit, checkpoint), ``actions.json`` (every figure and
+per-candidate errors), ``errors.png`` (histograms) and ``candidates_<task>.png`` (the top
+candidates' action frames drawn on a held-out cloud).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from numpy.typing import NDArray
+
+from comok.action import ActionChain
+from comok.data.loader import ComokDataset, LoaderConfig, collate
+from comok.data.schema import SampleRecord
+from comok.errors import InvalidInputError
+from comok.fileio import atomic_write_text
+from comok.geometry.numpy_api import inverse
+from comok.policy.checkpoint import LoadedPolicy
+from comok.policy.predict import predict_batch
+from comok.policy.sampler import SamplerConfig
+
+SPARSE = ("mug_on_rack", "cable_insertion")
+DENSE = ("grasp", "stable_placement")
+ROT_WEIGHT = 0.1  # [m / rad] in the closest-chain distance
+
+
+@dataclass(frozen=True)
+class EvalConfig:
+    """Attributes: scenes per task; candidates per scene; check: candidates executed per scene
+    (dense tasks); steps: sampler steps; seed; execute_sparse: also execute the top candidate of
+    the sparse tasks and pour."""
+
+    scenes: int = 20
+    candidates: int = 32
+    check: int = 8
+    steps: int = 12
+    seed: int = 0
+    execute_sparse: bool = True
+
+    def __post_init__(self) -> None:
+        for key in ("scenes", "candidates", "check", "steps"):
+            if not isinstance(getattr(self, key), int) or getattr(self, key) < 1:
+                raise InvalidInputError(f"eval.{key}", f"must be an integer >= 1, got {getattr(self, key)!r}")
+
+
+def rotation_angle_deg(Ra: NDArray[np.float64], Rb: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Geodesic angle [deg] between rotations ``(..., 3, 3)``."""
+    cos = (np.einsum("...ij,...ij->...", Ra, Rb) - 1.0) / 2.0
+    angle: NDArray[np.float64] = np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
+    return angle
+
+
+def closest_errors(candidates: Sequence[ActionChain], truth: Sequence[ActionChain]) -> dict[str, NDArray[np.float64]]:
+    """Per candidate: action and realised errors to the closest ground-truth chain (see module docstring)."""
+    goal = np.stack([c.stages[-1].T_action_seq[-1] for c in truth])  # (G, 4, 4)
+    aff = np.stack([c.stages[-1].T_affordance for c in truth])
+    out: dict[str, list[float]] = {"t_mm": [], "r_deg": [], "realised_t_mm": [], "realised_r_deg": []}
+    for cand in candidates:
+        last = cand.stages[-1]
+        T = last.T_action_seq[-1]
+        t = np.linalg.norm(goal[:, :3, 3] - T[:3, 3], axis=-1)
+        r = rotation_angle_deg(goal[:, :3, :3], T[:3, :3][None])
+        g = int(np.argmin(t + ROT_WEIGHT * np.radians(r)))
+        out["t_mm"].append(1000 * t[g])
+        out["r_deg"].append(r[g])
+        realised = T @ inverse(last.T_affordance) @ aff  # (G, 4, 4): where each true keypoint goes
+        tr = np.linalg.norm(goal[:, :3, 3] - realised[:, :3, 3], axis=-1)
+        rr = rotation_angle_deg(goal[:, :3, :3], realised[:, :3, :3])
+        h = int(np.argmin(tr + ROT_WEIGHT * np.radians(rr)))
+        out["realised_t_mm"].append(1000 * tr[h])
+        out["realised_r_deg"].append(rr[h])
+    return {k: np.asarray(v) for k, v in out.items()}
+
+
+def summary(values: NDArray[np.float64]) -> dict[str, float]:
+    if len(values) == 0:
+        return {"mean": math.nan, "median": math.nan, "p90": math.nan}
+    return {
+        "mean": float(np.mean(values)),
+        "median": float(np.median(values)),
+        "p90": float(np.percentile(values, 90)),
+    }
+
+
+def execute(record: SampleRecord, chain: ActionChain) -> bool:
+    """Run ``chain`` in the record's scene (rebuilt from task, seed and split) and check success."""
+    from comok.worlds.tasks import run_expert, sample_scene
+
+    scene = sample_scene(record.task, record.seed, record.split)
+    return bool(run_expert(scene, chain))
+
+
+def evaluate_actions(
+    policy: LoadedPolicy,
+    data: str | Path | Sequence[str | Path],
+    out: str | Path,
+    cfg: EvalConfig | None = None,
+    split: str = "heldout",
+    tasks: Sequence[str] | None = None,
+    progress: bool = True,
+) -> dict[str, Any]:
+    """Evaluate ``policy`` on ``split`` samples of ``data``; writes the report into ``out``."""
+    cfg = cfg or EvalConfig()
+    dataset = ComokDataset(data, LoaderConfig(splits=(split,), augment=None, s_max=policy.model.cfg.s_max))
+    if len(dataset) == 0:
+        raise InvalidInputError(str(data), f"no {split} samples with labels", "generate them with `comok generate`")
+    present = sorted({dataset.meta(i)["task"] for i in range(len(dataset))})
+    wanted = [t for t in (tasks or present) if t in present]
+    sampler = SamplerConfig(num_candidates=cfg.candidates, steps=cfg.steps)
+    results: dict[str, Any] = {}
+    plots: dict[str, Any] = {}
+    for task in wanted:
+        indices = [i for i in range(len(dataset)) if dataset.meta(i)["task"] == task][: cfg.scenes]
+        results[task] = evaluate_task(policy, dataset, task, indices, cfg, sampler, progress, plots)
+    report = {
+        "checkpoint": str(policy.path),
+        "step": policy.config.get("step"),
+        "split": split,
+        "seed": cfg.seed,
+        "config": cfg.__dict__,
+        "commit": git_commit(),
+        "tasks": results,
+    }
+    write_report(Path(out), report, plots)
+    return report
+
+
+def evaluate_task(
+    policy: LoadedPolicy,
+    dataset: ComokDataset,
+    task: str,
+    indices: Sequence[int],
+    cfg: EvalConfig,
+    sampler: SamplerConfig,
+    progress: bool,
+    plots: dict[str, Any],
+) -> dict[str, Any]:
+    from tqdm import tqdm
+
+    errors: dict[str, list[float]] = {}
+    valid, checked, top_ok, executed = 0, 0, 0, 0
+    for k, i in enumerate(tqdm(indices, desc=f"eval {task}", disable=not progress)):
+        record = dataset.record(i)
+        batch = collate([dataset[i]])
+        gen = torch.Generator().manual_seed(cfg.seed * 100_003 + i)
+        chains = predict_batch(policy, batch, [record.stage_manipulated], sampler, gen)[0]
+        if k == 0:
+            plots[task] = (record, chains[:8])
+        if task in SPARSE:
+            for key, v in closest_errors(chains, record.chains).items():
+                errors.setdefault(key, []).extend(v.tolist())
+        if task in DENSE:
+            picks = chains[:1] + chains[1:][: cfg.check - 1]  # the top-ranked + the next in rank order
+            ok = [execute(record, c) for c in picks]
+            valid, checked, top_ok = valid + sum(ok), checked + len(ok), top_ok + int(ok[0])
+            executed += 1
+        elif cfg.execute_sparse:
+            top_ok, executed = top_ok + int(execute(record, chains[0])), executed + 1
+    result: dict[str, Any] = {"scenes": len(indices), "candidates": cfg.candidates}
+    for key, values in errors.items():
+        result[key] = summary(np.asarray(values))
+    result["raw"] = dict(errors)
+    if task in DENSE:
+        result["valid_ratio"] = valid / max(checked, 1)
+        result["checked"] = checked
+    if executed:
+        result["top1_success"] = top_ok / executed
+    return result
+
+
+def record_meta_texts(record: SampleRecord) -> str:
+    return f"{record.task} seed {record.seed} ({record.split})"
+
+
+def git_commit() -> str:
+    try:
+        return subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, check=False).stdout.strip()
+    except OSError:
+        return ""
+
+
+def write_report(out: Path, report: dict[str, Any], plots: dict[str, Any]) -> None:
+    out.mkdir(parents=True, exist_ok=True)
+    lines = [
+        "# Generated action distribution (held-out instances)",
+        "",
+        f"checkpoint `{report['checkpoint']}` (step {report['step']}), split {report['split']}, "
+        f"seed {report['seed']}, commit `{report['commit'][:10]}`, config `{json.dumps(report['config'])}`",
+        "",
+        "| task | scenes | t err median [mm] | t mean | t p90 | rot err median [deg] | rot mean | rot p90 "
+        "| realised t median [mm] | realised rot median [deg] | valid ratio | top-1 success |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+
+    def fmt(x: Any, spec: str = ".1f") -> str:
+        return "-" if x is None or (isinstance(x, float) and math.isnan(x)) else format(x, spec)
+
+    for task, r in report["tasks"].items():
+        t, rot = r.get("t_mm", {}), r.get("r_deg", {})
+        rt, rr = r.get("realised_t_mm", {}), r.get("realised_r_deg", {})
+        vr, top = r.get("valid_ratio"), r.get("top1_success")
+        lines.append(
+            f"| {task} | {r['scenes']} | {fmt(t.get('median'))} | {fmt(t.get('mean'))} | {fmt(t.get('p90'))} "
+            f"| {fmt(rot.get('median'))} | {fmt(rot.get('mean'))} | {fmt(rot.get('p90'))} "
+            f"| {fmt(rt.get('median'))} | {fmt(rr.get('median'))} "
+            f"| {fmt(None if vr is None else 100 * vr, '.0f')}{'%' if vr is not None else ''} "
+            f"| {fmt(None if top is None else 100 * top, '.0f')}{'%' if top is not None else ''} |"
+        )
+    lines += [
+        "",
+        "Errors are to the closest ground-truth chain at the last frame of the last stage; realised = the",
+        "candidate's object motion applied to the true keypoint. Valid ratio: executed candidates passing",
+        "the task's physics check. ![errors](errors.png)",
+        "",
+    ]
+    atomic_write_text(out / "actions.md", "\n".join(lines))
+    atomic_write_text(out / "actions.json", json.dumps(report, indent=1, sort_keys=True) + "\n")
+    plot_errors(out / "errors.png", report)
+    for task, (record, chains) in plots.items():
+        plot_candidates(out / f"candidates_{task}.png", record, chains)
+
+
+def plot_errors(path: Path, report: dict[str, Any]) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    sparse = [t for t in report["tasks"] if "raw" in report["tasks"][t] and report["tasks"][t]["raw"]]
+    fig, axes = plt.subplots(max(len(sparse), 1), 2, figsize=(9, 3 * max(len(sparse), 1)), squeeze=False)
+    for row, task in enumerate(sparse):
+        raw = report["tasks"][task]["raw"]
+        axes[row, 0].hist(raw["t_mm"], bins=30, color="tab:blue")
+        axes[row, 0].set_xlabel("translation error [mm]")
+        axes[row, 0].set_title(task)
+        axes[row, 1].hist(raw["r_deg"], bins=30, color="tab:orange")
+        axes[row, 1].set_xlabel("rotation error [deg]")
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def plot_candidates(path: Path, record: SampleRecord, chains: Sequence[ActionChain]) -> None:
+    from comok.sensors import PointCloud
+    from comok.worlds.render import plot_cloud
+
+    frames = [c.stages[-1].T_action_seq[-1] for c in chains]
+    frames += [c.stages[0].T_action_seq[-1] for c in chains if len(c.stages) > 1]
+    cloud = PointCloud(record.points, record.instance, record.names)
+    plot_cloud(path, cloud, frames, f"{record_meta_texts(record)}: top {len(chains)} candidates", axis_length=0.03)
