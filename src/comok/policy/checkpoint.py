@@ -127,7 +127,7 @@ def load_weights(module: torch.nn.Module, path: Path) -> None:
 def load_policy(folder: str | os.PathLike[str]) -> LoadedPolicy:
     """Load a model folder, a training checkpoint, or a run folder (its ``model/``)."""
     path = Path(folder)
-    if (path / "model" / CONFIG).is_file() and not (path / CONFIG).is_file():
+    if (path / "model" / CONFIG).is_file():  # a run folder: its latest EMA model
         path = path / "model"
     config = read_config(path)
     try:

@@ -58,8 +58,9 @@ class PolicyInputs:
 
     @property
     def regions(self) -> torch.Tensor:
-        """``(B, 2 S, P)``: o_manipulated_0, o_env_0, o_manipulated_1, ..."""
-        return torch.stack((self.manipulated, self.env), dim=2).flatten(1, 2)
+        """``(B, 2 S, P)``: o_manipulated_0, o_env_0, o_manipulated_1, ... (empty for padded stages)."""
+        both = torch.stack((self.manipulated, self.env), dim=2) & self.stage_mask[:, :, None, None]
+        return both.flatten(1, 2)
 
     def to(self, device: torch.device | str) -> PolicyInputs:
         return replace(

@@ -78,7 +78,8 @@ def sample_candidates(
     score = ranking_score(model, compact, T_real, schedule, cfg.rank_levels, generator)
     T = torch.eye(4).expand(B, N, L, 4, 4).clone()
     T[:, :, slots] = T_real
-    return T, score
+    padded = ~memory.pose_valid[:, None, :, None, None]  # slots real in another scene of the batch
+    return torch.where(padded, torch.eye(4), T), score
 
 
 def ranking_score(

@@ -1,0 +1,140 @@
+"""The trainer on a tiny generated dataset: metrics, checkpoints, exact resume, config errors, LR shape."""
+
+from __future__ import annotations
+
+import itertools
+import json
+import math
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import pytest
+
+from comok.errors import InvalidInputError
+from comok.policy import text as text_module
+from comok.policy.checkpoint import RAW_WEIGHTS, STATE, WEIGHTS, load_policy
+from comok.policy.trainer import RunConfig, TrainConfig, lr_factor, train
+from tests.policy.synthetic import TINY, FakeSentenceModel, make_dataset
+
+CONFIG = RunConfig(
+    policy=TINY,
+    train=TrainConfig(steps=4, batch_size=4, draws=2, checkpoint_every=2, log_every=1, workers=0, warmup=2),
+)
+KEYS = {"step", "loss", "loss_t", "loss_r", "lr", "grad_norm", "samples_per_s"}
+DETERMINISTIC = ("step", "loss", "loss_t", "loss_r", "lr", "grad_norm")
+
+
+def metrics(run: Path) -> list[dict[str, float]]:
+    return [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
+
+
+@dataclass
+class Runs:
+    data: Path
+    whole: Path  # 4 steps in one call
+    resumed: Path  # 2 steps, then resumed to 4
+    half: list[dict[str, float]]  # metrics of the resumed run after its first call
+    half_checkpoints: list[str]
+    sentence_calls: list[list[str]]
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Runs]:
+    """One dataset, one uninterrupted run and one interrupted-and-resumed run for the module.
+
+    The sentence model is replaced by :class:`FakeSentenceModel` (the real one takes 10 s or more
+    to load here); the trainer's text path is otherwise the real one (TextCache, checkpointed cache).
+    """
+    root = tmp_path_factory.mktemp("trainer")
+    fake = FakeSentenceModel()
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(text_module, "_MODEL", fake)
+        data = make_dataset(root / "data", num=8, num_points=128)
+        whole = train(data, root / "whole", CONFIG, progress=False)
+        resumed = train(data, root / "resumed", CONFIG, progress=False, max_steps=2)
+        half = metrics(resumed)
+        half_checkpoints = sorted(p.name for p in (resumed / "checkpoints").iterdir())
+        train(data, resumed, None, resume=True, progress=False)
+        yield Runs(data, whole, resumed, half, half_checkpoints, fake.calls)
+
+
+def test_metrics_and_run_folder(runs: Runs) -> None:
+    records = metrics(runs.whole)
+    assert [r["step"] for r in records] == [1, 2, 3, 4]
+    for r in records:
+        assert set(r) == KEYS
+        assert all(math.isfinite(r[k]) for k in KEYS)
+        assert r["loss"] > 0 and r["grad_norm"] > 0 and r["samples_per_s"] > 0
+        assert r["loss"] == pytest.approx((r["loss_t"] + r["loss_r"]) / 2, rel=1e-5)
+    # warm-up over 2 steps (the logged LR is the next step's), then cosine down to the floor
+    tc = CONFIG.train
+    assert [r["lr"] for r in records] == pytest.approx([tc.lr * lr_factor(s, tc) for s in (1, 2, 3, 4)])
+    assert sorted(p.name for p in (runs.whole / "checkpoints").iterdir()) == ["step_0000002", "step_0000004"]
+    for name in (WEIGHTS, RAW_WEIGHTS, STATE):
+        assert (runs.whole / "checkpoints" / "step_0000004" / name).is_file()
+    saved = json.loads((runs.whole / "config.json").read_text())
+    assert RunConfig.from_dict(saved) == CONFIG
+    assert saved["data"] == [str(runs.data)]
+    # the run's model folder loads, with every text of the dataset cached
+    loaded = load_policy(runs.whole / "model")
+    assert loaded.config["step"] == 4 and loaded.model.cfg == TINY
+    assert loaded.texts.missing(["hang the mug on the rack", "grasp the mug", "stage 1 of the mug"]) == []
+    # three texts, embedded in one batch per train() call, and never again on resume
+    assert runs.sentence_calls == [["grasp the mug", "hang the mug on the rack", "stage 1 of the mug"]] * 2
+
+
+def test_load_policy_accepts_a_run_folder(runs: Runs) -> None:
+    assert load_policy(runs.whole).path == runs.whole / "model"
+
+
+def test_resume_is_exact(runs: Runs) -> None:
+    assert [r["step"] for r in runs.half] == [1, 2] and runs.half_checkpoints == ["step_0000002"]
+    whole, resumed = metrics(runs.whole), metrics(runs.resumed)
+    assert [r["step"] for r in resumed] == [1, 2, 3, 4]
+    for a, b in zip(whole, resumed, strict=True):
+        assert {k: a[k] for k in DETERMINISTIC} == {k: b[k] for k in DETERMINISTIC}
+    for rel in ("model/" + WEIGHTS, "checkpoints/step_0000004/" + WEIGHTS, "checkpoints/step_0000004/" + RAW_WEIGHTS):
+        assert (runs.whole / rel).read_bytes() == (runs.resumed / rel).read_bytes(), rel
+    # the weights did train: the checkpoints of steps 2 and 4 differ
+    step2 = (runs.whole / "checkpoints/step_0000002" / RAW_WEIGHTS).read_bytes()
+    assert step2 != (runs.whole / "checkpoints/step_0000004" / RAW_WEIGHTS).read_bytes()
+
+
+def test_checkpointed_folder_needs_resume_and_resume_needs_checkpoints(runs: Runs, tmp_path: Path) -> None:
+    before = (runs.whole / "metrics.jsonl").read_bytes()
+    with pytest.raises(InvalidInputError, match="already holds checkpoints"):
+        train(runs.data, runs.whole, CONFIG, progress=False)
+    assert (runs.whole / "metrics.jsonl").read_bytes() == before  # nothing was touched
+    with pytest.raises(InvalidInputError, match="nothing to resume"):
+        train(runs.data, tmp_path / "fresh", CONFIG, resume=True, progress=False)
+    assert not (tmp_path / "fresh").exists()
+
+
+def test_run_config_from_dict_rejects_unknown_keys() -> None:
+    with pytest.raises(InvalidInputError, match=r"config\.train: unknown keys \['stepz'\]") as info:
+        RunConfig.from_dict({"train": {"stepz": 3}})
+    assert "valid keys" in str(info.value) and "'steps'" in str(info.value) and "'warmup'" in str(info.value)
+    with pytest.raises(InvalidInputError, match=r"valid keys.*'width'"):
+        RunConfig.from_dict({"policy": {"widht": 3}})
+    with pytest.raises(InvalidInputError, match=r"valid keys.*'dropout'"):
+        RunConfig.from_dict({"augment": {"drop": 0.1}})
+    with pytest.raises(InvalidInputError, match=r"unknown sections \['optimiser'\]"):
+        RunConfig.from_dict({"optimiser": {}})
+    assert RunConfig.from_dict(CONFIG.to_dict()) == CONFIG
+    assert RunConfig.from_dict({"train": {"steps": 9}}).train.steps == 9
+    with pytest.raises(InvalidInputError, match=r"train\.batch_size"):
+        TrainConfig(batch_size=0)
+
+
+def test_lr_factor_warms_up_linearly_then_follows_a_cosine() -> None:
+    tc = TrainConfig(steps=110, warmup=10, min_lr_ratio=0.1)
+    warm = [lr_factor(s, tc) for s in range(10)]
+    assert warm == pytest.approx([(s + 1) / 10 for s in range(10)])
+    assert lr_factor(10, tc) == pytest.approx(1.0)
+    assert lr_factor(60, tc) == pytest.approx(0.1 + 0.9 * 0.5)  # half-way: the cosine's midpoint
+    assert lr_factor(35, tc) == pytest.approx(0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi / 4)))
+    assert lr_factor(110, tc) == pytest.approx(0.1) and lr_factor(500, tc) == pytest.approx(0.1)
+    decay = [lr_factor(s, tc) for s in range(10, 111)]
+    assert all(b < a for a, b in itertools.pairwise(decay))
+    assert lr_factor(0, TrainConfig(steps=5, warmup=0)) == pytest.approx(1.0)  # no warm-up
