@@ -5,6 +5,7 @@ from __future__ import annotations
 import itertools
 import json
 import math
+import shutil
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -109,6 +110,21 @@ def test_checkpointed_folder_needs_resume_and_resume_needs_checkpoints(runs: Run
     with pytest.raises(InvalidInputError, match="nothing to resume"):
         train(runs.data, tmp_path / "fresh", CONFIG, resume=True, progress=False)
     assert not (tmp_path / "fresh").exists()
+
+
+def test_resume_can_move_the_end_of_the_run(runs: Runs, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr(text_module, "_MODEL", FakeSentenceModel())
+    run = tmp_path / "longer"
+    shutil.copytree(runs.whole, run)
+    with pytest.raises(InvalidInputError, match="not after"):
+        train(runs.data, run, None, resume=True, progress=False, horizon=3)
+    with pytest.raises(InvalidInputError, match="only a resumed run"):
+        train(runs.data, tmp_path / "new", CONFIG, progress=False, horizon=6)
+    train(runs.data, run, None, resume=True, progress=False, horizon=6)
+    steps = [m["step"] for m in metrics(run)]
+    assert steps == [1, 2, 3, 4, 5, 6]
+    saved = json.loads((run / "model" / "config.json").read_text())
+    assert saved["train"]["steps"] == 6 and saved["horizon_changed_at"] == [4] and saved["step"] == 6
 
 
 def test_run_config_from_dict_rejects_unknown_keys() -> None:

@@ -17,7 +17,7 @@ def register(sub: Any) -> None:
     p.add_argument("--data", nargs="+", required=True, metavar="DIR", help="dataset folder(s) from comok generate")
     p.add_argument("--out", required=True, metavar="RUN", help="run folder (checkpoints, metrics, model)")
     p.add_argument("--config", metavar="JSON", help="config file with sections policy / train / augment")
-    p.add_argument("--steps", type=int, help="override train.steps")
+    p.add_argument("--steps", type=int, help="override train.steps (with --resume: move the run's end)")
     p.add_argument("--batch-size", type=int, help="override train.batch_size")
     p.add_argument("--workers", type=int, help="override train.workers (DataLoader processes)")
     p.add_argument("--resume", action="store_true", help="continue from the run's latest checkpoint")
@@ -46,18 +46,21 @@ def run_train(args: argparse.Namespace) -> int:
     from comok.policy.trainer import load_run_config, train
 
     cfg = load_run_config(args.config)
+    horizon = args.steps if args.resume else None
     overrides = {
         k: v
         for k, v in (("steps", args.steps), ("batch_size", args.batch_size), ("workers", args.workers))
         if v is not None
     }
+    if args.resume:
+        overrides.pop("steps", None)
     if overrides:
         if args.resume:
             raise InvalidInputError(
                 "--resume", "takes its config from the checkpoint", "drop --steps/--batch-size/--workers"
             )
         cfg = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, **overrides))
-    run = train(args.data, args.out, cfg, resume=args.resume, progress=not args.no_progress)
+    run = train(args.data, args.out, cfg, resume=args.resume, progress=not args.no_progress, horizon=horizon)
     print(f"trained: {run / 'model'} (metrics in {run / 'metrics.jsonl'})")
     return 0
 

@@ -22,7 +22,7 @@ class Attention(nn.Module):
         """``(2, B, heads, Lk, W / heads)``: the projected memory (reusable across queries)."""
         B, Lk, W = memory.shape
         kv: torch.Tensor = self.kv(memory)
-        return kv.view(B, Lk, 2, self.heads, W // self.heads).permute(2, 0, 3, 1, 4)
+        return kv.view(B, Lk, 2, self.heads, W // self.heads).permute(2, 0, 3, 1, 4).contiguous()
 
     def forward(
         self, x: torch.Tensor, memory: torch.Tensor | None, allowed: torch.Tensor, kv: torch.Tensor | None = None

@@ -91,8 +91,16 @@ def make_grouping(cfg: PolicyConfig, points: torch.Tensor, point_mask: torch.Ten
         return idx, nb, torch.isfinite(dist)
 
     c_all, n_all, m_all = groups(points, point_mask, cfg.groups_all)
-    flat = points[:, None].expand(B, R, P, 3).reshape(B * R, P, 3)
-    c_reg, n_reg, m_reg = groups(flat, region_valid.reshape(B * R, P), cfg.groups_per_region)
+    # regions: gather each region's points first (valid ones first, original order kept), so FPS
+    # and kNN run over the largest region's size instead of the whole cloud; indices map back
+    flat_valid = region_valid.reshape(B * R, P)
+    size = max(int(flat_valid.sum(-1).max()) if flat_valid.numel() else 0, k)
+    order = torch.argsort((~flat_valid).to(torch.int8), dim=-1, stable=True)[:, :size]  # (B R, size)
+    sub_points = torch.gather(points.repeat_interleave(R, dim=0), 1, order[..., None].expand(-1, -1, 3))
+    sub_valid = torch.gather(flat_valid, 1, order)
+    c_sub, n_sub, m_reg = groups(sub_points, sub_valid, cfg.groups_per_region)
+    c_reg = torch.gather(order, 1, c_sub)
+    n_reg = torch.gather(order, 1, n_sub.flatten(1)).view_as(n_sub)
     g = cfg.groups_per_region
     token_mask = torch.cat(
         (point_mask.any(-1, keepdim=True).expand(B, cfg.groups_all), region_valid.any(-1).repeat_interleave(g, dim=1)),

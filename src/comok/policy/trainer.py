@@ -106,7 +106,9 @@ class RunConfig:
     @classmethod
     def from_dict(cls, data: Mapping[str, Any]) -> RunConfig:
         """Sections ``policy``, ``train``, ``augment``; missing keys take defaults, unknown keys are errors."""
-        unknown = sorted(set(data) - {"policy", "train", "augment", "format", "data", "step", "commit"})
+        unknown = sorted(
+            set(data) - {"policy", "train", "augment", "format", "data", "step", "commit", "horizon_changed_at"}
+        )
         if unknown:
             raise InvalidInputError("config", f"unknown sections {unknown}", "use policy, train, augment")
 
@@ -233,12 +235,16 @@ def train(
     resume: bool = False,
     progress: bool = True,
     max_steps: int | None = None,
+    horizon: int | None = None,
 ) -> Path:
     """Train (or resume) a run in ``out``; returns the run folder. ``max_steps`` stops early
-    (after that many steps of this call) without changing the schedule, e.g. to test resuming."""
+    (after that many steps of this call) without changing the schedule, e.g. to test resuming.
+    ``horizon`` (with ``resume``) moves the end of the run, and with it the cosine schedule, to
+    that many steps: the resumed run is then no longer the uninterrupted one, and the saved
+    config says so (``train.steps`` and ``horizon_changed_at``)."""
     run = Path(out)
     rank, world, device = distributed()
-    start, state = 0, None
+    start, state, changed = 0, None, None
     if resume:
         last = latest_checkpoint(run)
         if last is None:
@@ -247,6 +253,14 @@ def train(
         config = RunConfig.from_dict(saved)
         state = ckpt.read_state(last / ckpt.STATE)
         start = int(state["step"])
+        changed = saved.get("horizon_changed_at")
+        if horizon is not None and horizon != config.train.steps:
+            if horizon <= start:
+                raise InvalidInputError("--steps", f"{horizon} is not after the checkpoint's step {start}")
+            config = dataclasses.replace(config, train=dataclasses.replace(config.train, steps=horizon))
+            changed = [*(changed or []), start]
+    elif horizon is not None:
+        raise InvalidInputError("horizon", "only a resumed run can change its number of steps", "set train.steps")
     elif latest_checkpoint(run) is not None:
         raise InvalidInputError(str(run), "already holds checkpoints", "pass --resume, or choose a new --out")
     cfg = config or RunConfig()
@@ -287,6 +301,8 @@ def train(
     )
     schedule = NoiseSchedule(s_min=cfg.policy.s_min)
     resolved = {**cfg.to_dict(), "data": [str(p) for p in ([data] if isinstance(data, str | os.PathLike) else data)]}
+    if resume and changed:
+        resolved["horizon_changed_at"] = changed
     if rank == 0:
         run.mkdir(parents=True, exist_ok=True)
         truncate_metrics(run / "metrics.jsonl", start)
