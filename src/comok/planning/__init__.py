@@ -1,0 +1,1 @@
+"""Planning: the task planner (sentence -> stages); motion generation arrives with issue 6."""
