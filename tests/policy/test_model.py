@@ -70,7 +70,8 @@ def test_zero_initialised_output_is_the_zero_denoiser() -> None:
     torch.manual_seed(0)
     m = ComokPolicy(TINY).eval()
     T, s = poses()
-    assert torch.equal(run(m, random_inputs(B), T, s), torch.zeros(B, N, L, 6))
+    # the rotation estimate is the input rotation re-orthonormalised: zero up to float32 rounding
+    assert torch.allclose(run(m, random_inputs(B), T, s), torch.zeros(B, N, L, 6), atol=1e-6)
 
 
 def test_padded_pose_slots_do_not_change_real_slots(reference: Reference) -> None:

@@ -36,6 +36,8 @@ class PolicyConfig:
             text tokens and stage ``s``'s own region tokens (off: every token; the region tokens
             are told apart by a learned region embedding either way).
         text_dim: Width of the sentence embeddings.
+        rotation_sigma_data: Spread [rad] of the clean rotations in the rotation preconditioning
+            (:func:`comok.policy.model.denoising_vector`).
     """
 
     width: int = 128
@@ -53,6 +55,7 @@ class PolicyConfig:
     s_min: float = 2e-3
     stage_attention_mask: bool = False
     text_dim: int = TEXT_DIM
+    rotation_sigma_data: float = 1.0
 
     def __post_init__(self) -> None:
         positive = (
@@ -77,6 +80,10 @@ class PolicyConfig:
             raise InvalidInputError("policy.heads", f"{self.heads} does not divide width {self.width}")
         if not (math.isfinite(self.group_scale) and self.group_scale > 0):
             raise InvalidInputError("policy.group_scale", f"must be > 0, got {self.group_scale!r}")
+        if not (math.isfinite(self.rotation_sigma_data) and self.rotation_sigma_data > 0):
+            raise InvalidInputError(
+                "policy.rotation_sigma_data", f"must be > 0 [rad], got {self.rotation_sigma_data!r}"
+            )
         if not 0 < self.s_min < 1:
             raise InvalidInputError("policy.s_min", f"must be in (0, 1), got {self.s_min!r}")
 

@@ -34,7 +34,9 @@ from dataclasses import dataclass, fields, replace
 import torch
 from torch import nn
 
+from comok.geometry.so3 import rot6d_to_rotmat, rotmat_to_rot6d, so3_log
 from comok.policy.config import PolicyConfig
+from comok.policy.diffusion import SIGMA_R_MAX
 from comok.policy.layers import DecoderLayer, EncoderLayer
 from comok.policy.pointcloud import Grouping, PointTokenizer, fourier_features, make_grouping
 
@@ -121,6 +123,29 @@ def pose_features(T: torch.Tensor) -> torch.Tensor:
     return torch.cat((T[..., :3, 3], R[..., :, 0], R[..., :, 1]), dim=-1)
 
 
+def denoising_vector(
+    T: torch.Tensor, s: torch.Tensor, f_t: torch.Tensor, f_r: torch.Tensor, sigma_data: float
+) -> torch.Tensor:
+    """The normalised denoising vector ``(..., 6)`` from the network's raw outputs.
+
+    Translation: ``f_t`` is the vector itself (noise prediction, which is well conditioned for
+    translations). Rotation: a clean-rotation estimate with EDM-style preconditioning,
+    ``R0_hat = GramSchmidt(c_skip rot6d(R_s) + c_out f_r)``, ``c_skip = sd^2 / (sigma^2 + sd^2)``,
+    ``c_out = sigma sd / sqrt(sigma^2 + sd^2)`` (``sd`` = ``sigma_data`` [rad]), and the vector is
+    ``log(R_s^T R0_hat) / sigma_r``. At small noise the network thus outputs a world-frame
+    correction of the noisy rotation, at large noise the clean rotation itself; asking it for
+    ``log(R_s^T R_0) / sigma_r`` directly (a product of the input rotation with the one it must
+    infer) does not train: on a memorisation task the rotation loss stays near 0.8 where this
+    parameterisation reaches 0.1. Zero outputs give the zero vector (``R0_hat = R_s``).
+    """
+    R_s = T[..., :3, :3]
+    sigma = (SIGMA_R_MAX * s)[..., None, None].to(T.dtype)  # (B, N, 1, 1) against (B, N, L, 6)
+    denom = torch.sqrt(sigma**2 + sigma_data**2)
+    six = (sigma_data**2 / denom**2) * rotmat_to_rot6d(R_s) + (sigma * sigma_data / denom) * f_r
+    v_r = so3_log(R_s.transpose(-1, -2) @ rot6d_to_rotmat(six)) / sigma
+    return torch.cat((f_t, v_r), dim=-1)
+
+
 class ComokPolicy(nn.Module):
     """Scene encoder + pose-token denoiser (see the module docstring)."""
 
@@ -144,7 +169,7 @@ class ComokPolicy(nn.Module):
         self.pose_in = nn.Sequential(nn.Linear(9, W), nn.GELU(), nn.Linear(W, W))
         self.level_in = nn.Sequential(nn.Linear(2 * cfg.fourier_bands, W), nn.GELU(), nn.Linear(W, W))
         self.decoder = nn.ModuleList(DecoderLayer(W, cfg.heads, cfg.mlp_ratio) for _ in range(cfg.decoder_layers))
-        self.out_norm, self.out = nn.LayerNorm(W), nn.Linear(W, 6)
+        self.out_norm, self.out = nn.LayerNorm(W), nn.Linear(W, 9)  # translation (3), rotation (6D)
         nn.init.zeros_(self.out.weight)  # start as the zero denoiser
         nn.init.zeros_(self.out.bias)
         slots = torch.arange(cfg.num_pose_tokens)
@@ -217,5 +242,5 @@ class ComokPolicy(nn.Module):
         self_allowed = memory.pose_valid[:, None, :]
         for layer, kv in zip(self.decoder, memory.kv, strict=True):
             h = layer(h, self_allowed, kv, cross)
-        out: torch.Tensor = self.out(self.out_norm(h))
-        return out
+        raw = self.out(self.out_norm(h))
+        return denoising_vector(T, s, raw[..., :3], raw[..., 3:], self.cfg.rotation_sigma_data)
