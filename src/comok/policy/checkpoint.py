@@ -144,6 +144,19 @@ def load_policy(folder: str | os.PathLike[str]) -> LoadedPolicy:
     return LoadedPolicy(model, texts, config, path)
 
 
+DEFAULT_MODEL = Path(__file__).parent / "default"
+"""The shipped model folder (trained by the commands in its ``README.md``)."""
+
+
+def load_default_policy() -> LoadedPolicy:
+    """The shipped default model."""
+    if not (DEFAULT_MODEL / CONFIG).is_file():
+        raise CheckpointError(
+            f"{DEFAULT_MODEL}: the shipped model is missing; reinstall comok, or pass a trained run folder"
+        )
+    return load_policy(DEFAULT_MODEL)
+
+
 def state_bytes(state: dict[str, Any]) -> bytes:
     buffer = io.BytesIO()
     torch.save(state, buffer)

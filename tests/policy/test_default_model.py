@@ -1,0 +1,31 @@
+"""The shipped default model loads, knows every task's texts, and samples valid chains."""
+
+from __future__ import annotations
+
+import torch
+
+from comok.policy.checkpoint import DEFAULT_MODEL, FORMAT, load_default_policy
+from comok.policy.sampler import SamplerConfig, sample_candidates
+from comok.tasks import TASK_NAMES
+from tests.policy.synthetic import random_inputs
+
+
+def test_shipped_model_loads_and_samples() -> None:
+    policy = load_default_policy()
+    assert policy.config["format"] == FORMAT and policy.config["step"] == policy.config["train"]["steps"]
+    size = sum(p.stat().st_size for p in DEFAULT_MODEL.iterdir())
+    assert size <= 25 * 2**20, size
+    texts = set(policy.texts.table)
+    for needed in ("hang the mug on the rack", "pour water into the container", "insert the cable into the clamp"):
+        assert needed in texts
+    assert {line.split("|")[1].strip() for line in (DEFAULT_MODEL / "actions.md").read_text().splitlines()
+            if line.startswith("| ") and "task" not in line} <= set(TASK_NAMES)  # fmt: skip
+    x = random_inputs(1, points=1024)
+    x.task_text = policy.texts.embed(["hang the mug on the rack"])
+    x.stage_text[:] = policy.texts.embed_nested([["grasp the mug", "hang the mug on the rack"]], policy.model.cfg.s_max)
+    T, score = sample_candidates(
+        policy.model, x, SamplerConfig(num_candidates=4, steps=4), torch.Generator().manual_seed(1)
+    )
+    R = T[..., :3, :3]
+    assert torch.isfinite(T).all() and torch.isfinite(score).all()
+    assert torch.allclose(R.transpose(-1, -2) @ R, torch.eye(3).expand_as(R), atol=1e-4)
