@@ -36,11 +36,14 @@ class PlanningError(ComokError):
 
 @dataclass(frozen=True)
 class StageTemplate:
-    """``text`` may hold ``{object}``; ``manipulated`` is ``"gripper"`` or a role; ``env`` a role or None."""
+    """``text`` may hold ``{object}``; ``manipulated`` is ``"gripper"`` or a role; ``env`` a role or
+    None; ``frames``: the K of the stage's ``T_action_seq``; ``deformable``: it moves a rope patch."""
 
     text: str
     manipulated: str
     env: str | None
+    frames: int = 2
+    deformable: bool = False
 
 
 @dataclass(frozen=True)
@@ -55,11 +58,14 @@ class TaskSpec:
 
 @dataclass(frozen=True)
 class PlannedStage:
-    """One stage to predict: sub-task text, o_manipulated (``"gripper"`` or an object name), o_env."""
+    """One stage to predict: sub-task text, o_manipulated (``"gripper"`` or an object name), o_env,
+    the number of frames and whether it moves a deformable object."""
 
     text: str
     manipulated: str
     env: str | None
+    frames: int = 2
+    deformable: bool = False
 
 
 @dataclass(frozen=True)
@@ -71,6 +77,7 @@ class Plan:
     similarity: float
     object: str | None = None
     skipped: tuple[PlannedStage, ...] = ()
+    task_text: str = ""  # the task's canonical sentence (its first example), object bound
 
 
 class Planner(Protocol):
@@ -113,7 +120,10 @@ DEFAULT_LIBRARY: tuple[TaskSpec, ...] = (
     TaskSpec(
         "mug_on_rack",
         ("hang the mug on the rack", "put the cup on the hook", "hang the cup on the peg", "place the mug on the rack"),
-        (StageTemplate("grasp the mug", GRIPPER, "mug"), StageTemplate("hang the mug on the rack", "mug", "rack")),
+        (
+            StageTemplate("grasp the mug", GRIPPER, "mug"),
+            StageTemplate("hang the mug on the rack", "mug", "rack", frames=3),
+        ),
     ),
     TaskSpec(
         "pour",
@@ -129,7 +139,7 @@ DEFAULT_LIBRARY: tuple[TaskSpec, ...] = (
         ("insert the cable into the clamp", "put the rope into the slot", "plug the wire into the clip"),
         (
             StageTemplate("grasp the cable", GRIPPER, "rope"),
-            StageTemplate("insert the cable into the clamp slot", "rope", "clamp"),
+            StageTemplate("insert the cable into the clamp slot", "rope", "clamp", deformable=True),
         ),
     ),
 )
@@ -198,6 +208,8 @@ class SentencePlanner:
                 t.text.replace(OBJECT_SLOT, obj or ""),
                 t.manipulated if t.manipulated == GRIPPER else self.role(t.manipulated, obj),
                 None if t.env is None else self.role(t.env, obj),
+                t.frames,
+                t.deformable,
             )
             for t in spec.stages
         ]
@@ -210,7 +222,8 @@ class SentencePlanner:
                 raise PlanningError(
                     f"the gripper holds {held!r}, but {spec.name} moves {stages[0].env!r}; put it down first"
                 )
-        return Plan(spec.name, tuple(stages), similarity, obj, tuple(skipped))
+        canonical = spec.examples[0].replace(OBJECT_SLOT, obj or "")
+        return Plan(spec.name, tuple(stages), similarity, obj, tuple(skipped), canonical)
 
     @staticmethod
     def role(role: str, obj: str | None) -> str:

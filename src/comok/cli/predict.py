@@ -1,0 +1,53 @@
+"""``comok predict``: task sentence + a user's point cloud -> candidate chains (chain JSON) for a
+robot's own planner. Runs the task planner, the region masks (from the cloud's labels) and the policy."""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+from typing import Any
+
+
+def register(sub: Any) -> None:
+    p = sub.add_parser("predict", help="predict candidate chains for a point cloud and a task sentence")
+    p.add_argument("--cloud", required=True, metavar="NPZ", help="points (N, 3) [m], world z up; instance + names")
+    p.add_argument("--task", required=True, metavar="SENTENCE", help='e.g. "hang the mug on the rack"')
+    p.add_argument("--out", required=True, metavar="JSON", help="chain file to write (comok.chains/1)")
+    p.add_argument("--model", metavar="DIR", help="model or run folder (default: the shipped model)")
+    p.add_argument("--held", metavar="OBJECT", help="object already in the gripper (its grasp stage is skipped)")
+    p.add_argument("--candidates", type=int, default=32)
+    p.add_argument("--steps", type=int, default=12, help="sampler steps")
+    p.add_argument("--seed", type=int, default=0)
+    p.set_defaults(run=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    import torch
+
+    from comok.action import CandidateSet, save_chains
+    from comok.planning.task_planner import SentencePlanner
+    from comok.policy.checkpoint import load_default_policy, load_policy
+    from comok.policy.observation import batch_from_cloud
+    from comok.policy.predict import predict_batch
+    from comok.policy.sampler import SamplerConfig
+    from comok.sensors import load_point_cloud
+
+    start = time.perf_counter()
+    cloud = load_point_cloud(args.cloud)
+    policy = load_policy(args.model) if args.model else load_default_policy()
+    plan = SentencePlanner(texts=policy.texts).plan(args.task, objects=cloud.names, held=args.held)
+    cfg = policy.model.cfg
+    batch, _ = batch_from_cloud(cloud, plan, cfg.s_max, cfg.k_max, seed=args.seed)
+    t_plan = time.perf_counter()
+    sampler = SamplerConfig(num_candidates=args.candidates, steps=args.steps)
+    manipulated = [s.manipulated for s in plan.stages]
+    chains = predict_batch(policy, batch, [manipulated], sampler, torch.Generator().manual_seed(args.seed))[0]
+    t_policy = time.perf_counter()
+    path = save_chains(Path(args.out), CandidateSet(tuple(chains), task=args.task))
+    print(
+        f"{plan.task} ({plan.similarity:.2f}): {len(plan.stages)} stage(s) "
+        f"{' -> '.join(s.text for s in plan.stages)}; {len(chains)} candidates, best score {chains[0].score:.3g}"
+    )
+    print(f"wrote {path}  (load + plan {t_plan - start:.2f} s, policy {t_policy - t_plan:.2f} s)")
+    return 0

@@ -1,0 +1,78 @@
+"""``comok predict``: a labelled cloud from any sensor + a sentence -> a valid chain file; bad inputs."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from comok.action import load_chains
+from comok.cli.main import main
+from comok.planning.task_planner import SentencePlanner
+from comok.policy.checkpoint import load_default_policy
+from comok.policy.observation import batch_from_cloud, support_mask
+from comok.sensors import PointCloud
+
+
+def tabletop(n_table: int = 6000, seed: int = 0, labelled: bool = True) -> PointCloud:
+    """A mug-and-rack scene as another sensor might give it: a noisy table plane, two blobs."""
+    rng = np.random.default_rng(seed)
+    table = np.c_[rng.uniform(-0.4, 0.4, (n_table, 2)), rng.normal(0, 0.002, n_table)]
+    mug = rng.normal(size=(800, 3)) * (0.035, 0.035, 0.045) + (0.1, -0.1, 0.05)
+    rack = np.c_[rng.normal(-0.15, 0.01, 900), rng.normal(0.15, 0.01, 900), rng.uniform(0.0, 0.3, 900)]
+    points = np.concatenate([table, mug, rack]).astype(np.float32)
+    instance = np.repeat(np.arange(3, dtype=np.int32), [n_table, 800, 900])
+    return PointCloud(
+        points,
+        instance if labelled else np.full(len(points), -1, np.int32),
+        ("table", "mug", "rack") if labelled else (),
+    )
+
+
+def test_predict_writes_valid_chains(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    cloud_file = tabletop().save_npz(tmp_path / "scene.npz")
+    out = tmp_path / "chains.json"
+    args = ["predict", "--cloud", str(cloud_file), "--task", "hang the mug on the rack", "--out", str(out)]
+    assert main([*args, "--candidates", "4", "--steps", "4"]) == 0
+    chains = load_chains(out)
+    assert len(chains) == 4 and [s.manipulated for s in chains.candidates[0].stages] == ["gripper", "mug"]
+    assert [s.num_frames for s in chains.candidates[0].stages] == [2, 3]
+    scores = [c.score for c in chains.candidates]
+    assert scores == sorted(scores, reverse=True)
+    assert "mug_on_rack" in capsys.readouterr().out
+
+
+def test_support_is_found_without_labels_and_the_cloud_is_resampled() -> None:
+    cloud = tabletop(labelled=False)
+    mask = support_mask(cloud)
+    assert mask[:6000].mean() > 0.95 and mask[6000:].mean() < 0.2
+    policy = load_default_policy()
+    plan = SentencePlanner(texts=policy.texts).plan("hang the mug on the rack")
+    batch, resampled = batch_from_cloud(tabletop(n_table=40000), plan, 3, 3, num_points=2048)
+    assert batch["points"].shape == (1, 2048, 3) and len(resampled) == 2048
+    assert (resampled.instance == 0).sum() == 512  # the table capped at 25%
+    assert float(batch["points"].abs().max()) <= 1.0 + 1e-5
+    with pytest.raises(Exception, match="no points labelled 'mug'"):
+        batch_from_cloud(cloud, plan, 3, 3)
+
+
+def test_bad_inputs_give_clear_errors(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    good = tabletop().save_npz(tmp_path / "scene.npz")
+    nan = tmp_path / "nan.npz"
+    points = tabletop().points.copy()
+    points[5] = np.nan
+    np.savez(nan, points=points)
+    empty = tmp_path / "empty.npz"
+    np.savez(empty, points=np.zeros((0, 3), np.float32))
+    cases = [
+        (tmp_path / "missing.npz", "hang the mug on the rack", "does not exist"),
+        (nan, "hang the mug on the rack", "NaN"),
+        (empty, "hang the mug on the rack", "empty"),
+        (good, "bake a cake", "no known task"),
+    ]
+    for cloud, sentence, message in cases:
+        assert main(["predict", "--cloud", str(cloud), "--task", sentence, "--out", str(tmp_path / "o.json")]) == 2
+        err = capsys.readouterr().err
+        assert "comok predict: error" in err and message in err, err
+    assert not (tmp_path / "o.json").exists()
