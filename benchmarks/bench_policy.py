@@ -6,8 +6,8 @@ Run: ``.venv/bin/python benchmarks/bench_policy.py [--model DIR] [--threads 2] [
   batch shaped like real data (``--batch`` scenes of 4096 points, a mug-on-rack layout, 4 noise
   draws each); the token grouping, done by the data workers, is timed separately per sample;
 - sampling latency [ms]: encode the scene once, then 32 candidates of a 2-stage chain (gripper
-  stage with 2 frames, object stage with 3) through ``--steps`` reverse steps plus the ranking
-  passes; median and 90th percentile over ``--repeats`` runs;
+  stage with 2 frames, object stage with 3) through ``--steps`` reverse steps (default 12, the
+  sampler's default, and 8) plus the ranking passes; median and 90th percentile over ``--repeats``;
 - peak memory: the process's peak resident set size [MiB] (``ru_maxrss``).
 
 Weights: ``--model`` (default: the shipped model when present, else a fresh network of the
@@ -72,7 +72,7 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--batch", type=int, default=16)
     parser.add_argument("--train-steps", type=int, default=10)
-    parser.add_argument("--steps", type=int, default=SamplerConfig().steps, help="sampler steps")
+    parser.add_argument("--steps", type=int, nargs="+", default=[SamplerConfig().steps, 8], help="sampler steps (each)")
     parser.add_argument("--candidates", type=int, default=32)
     parser.add_argument("--repeats", type=int, default=20)
     args = parser.parse_args()
@@ -114,13 +114,24 @@ def main() -> None:
     # sampling latency
     model.eval()
     one = synthetic_inputs(1, P, cfg, gen)
-    sampler = SamplerConfig(num_candidates=args.candidates, steps=args.steps)
-    lat = []
-    for _ in range(args.repeats + 2):
-        t = time.perf_counter()
-        sample_candidates(model, one, sampler, gen)
-        lat.append(1000 * (time.perf_counter() - t))
-    lat = sorted(lat[2:])
+    sampling = []
+    for steps in args.steps:
+        sampler = SamplerConfig(num_candidates=args.candidates, steps=steps)
+        lat = []
+        for _ in range(args.repeats + 2):
+            t = time.perf_counter()
+            sample_candidates(model, one, sampler, gen)
+            lat.append(1000 * (time.perf_counter() - t))
+        lat = sorted(lat[2:])
+        sampling.append(
+            {
+                "candidates": args.candidates,
+                "steps": steps,
+                "network_calls": steps + len(sampler.rank_levels) + 1,
+                "median_ms": statistics.median(lat),
+                "p90_ms": lat[int(0.9 * (len(lat) - 1))],
+            }
+        )
     commit = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True).stdout.strip()
     results: dict[str, Any] = {
         "machine": platform.machine(),
@@ -132,13 +143,7 @@ def main() -> None:
         "train_step_s": step_s,
         "train_samples_per_s": args.batch / step_s,
         "grouping_ms_per_sample": grouping_ms,
-        "sampling": {
-            "candidates": args.candidates,
-            "steps": args.steps,
-            "network_calls": args.steps + len(sampler.rank_levels) + 1,
-            "median_ms": statistics.median(lat),
-            "p90_ms": lat[int(0.9 * (len(lat) - 1))],
-        },
+        "sampling": sampling,
         "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
     }
     print(json.dumps(results, indent=1))

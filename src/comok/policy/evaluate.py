@@ -273,3 +273,17 @@ def plot_candidates(path: Path, record: SampleRecord, chains: Sequence[ActionCha
     frames += [c.stages[0].T_action_seq[-1] for c in chains if len(c.stages) > 1]
     cloud = PointCloud(record.points, record.instance, record.names)
     plot_cloud(path, cloud, frames, f"{record_meta_texts(record)}: top {len(chains)} candidates", axis_length=0.03)
+
+
+def merge_reports(folders: Sequence[str | Path], out: str | Path) -> dict[str, Any]:
+    """One report from several ``comok eval actions`` folders (e.g. tasks evaluated in parallel
+    processes): tasks are combined, the candidate pictures copied."""
+    import shutil
+
+    reports = [json.loads((Path(f) / "actions.json").read_text("utf-8")) for f in folders]
+    merged = {**reports[0], "tasks": {t: r for rep in reports for t, r in rep["tasks"].items()}}
+    write_report(Path(out), merged, {})
+    for f in folders:
+        for png in Path(f).glob("candidates_*.png"):
+            shutil.copy2(png, Path(out) / png.name)
+    return merged
