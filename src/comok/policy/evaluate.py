@@ -281,7 +281,10 @@ def merge_reports(folders: Sequence[str | Path], out: str | Path) -> dict[str, A
     import shutil
 
     reports = [json.loads((Path(f) / "actions.json").read_text("utf-8")) for f in folders]
-    merged = {**reports[0], "tasks": {t: r for rep in reports for t, r in rep["tasks"].items()}}
+    tasks = {t: {**r, "config": rep["config"]} for rep in reports for t, r in rep["tasks"].items()}
+    configs = {json.dumps(rep["config"], sort_keys=True) for rep in reports}
+    config = reports[0]["config"] if len(configs) == 1 else "per task, see actions.json"
+    merged = {**reports[0], "config": config, "tasks": tasks}
     write_report(Path(out), merged, {})
     for f in folders:
         for png in Path(f).glob("candidates_*.png"):
