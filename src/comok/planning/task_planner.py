@@ -35,15 +35,22 @@ class PlanningError(ComokError):
 
 
 @dataclass(frozen=True)
-class StageTemplate:
-    """``text`` may hold ``{object}``; ``manipulated`` is ``"gripper"`` or a role; ``env`` a role or
-    None; ``frames``: the K of the stage's ``T_action_seq``; ``deformable``: it moves a rope patch."""
+class PlannedStage:
+    """One stage to predict: sub-task text, o_manipulated (``"gripper"`` or an object name), o_env,
+    the number of frames (K of its ``T_action_seq``) and whether it moves a deformable object.
+
+    The task library's templates are the same record with roles in place of names (``"object"``
+    for the task's bound object) and ``{object}`` in the text."""
 
     text: str
     manipulated: str
     env: str | None
     frames: int = 2
     deformable: bool = False
+
+
+StageTemplate = PlannedStage
+"""A stage of a :class:`TaskSpec`, with roles instead of object names."""
 
 
 @dataclass(frozen=True)
@@ -54,18 +61,6 @@ class TaskSpec:
     examples: tuple[str, ...]
     stages: tuple[StageTemplate, ...]
     objects: tuple[str, ...] = ()
-
-
-@dataclass(frozen=True)
-class PlannedStage:
-    """One stage to predict: sub-task text, o_manipulated (``"gripper"`` or an object name), o_env,
-    the number of frames and whether it moves a deformable object."""
-
-    text: str
-    manipulated: str
-    env: str | None
-    frames: int = 2
-    deformable: bool = False
 
 
 @dataclass(frozen=True)
