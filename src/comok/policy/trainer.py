@@ -33,7 +33,6 @@ import torch
 import torch.distributed as dist
 from torch import nn
 
-from comok.data import schema as keys
 from comok.data.loader import AugmentConfig, ComokDataset, LoaderConfig, collate
 from comok.errors import InvalidInputError
 from comok.fileio import atomic_write_text
@@ -178,11 +177,11 @@ class Collator:
     def __init__(self, texts: TextCache, policy: PolicyConfig) -> None:
         self.texts, self.policy = texts, policy
 
-    def __call__(self, samples: Sequence[Mapping[str, Any]]) -> tuple[PolicyInputs, torch.Tensor, dict[str, Any]]:
+    def __call__(self, samples: Sequence[Mapping[str, Any]]) -> tuple[PolicyInputs, torch.Tensor]:
         batch = collate(samples)
         x = inputs_from_batch(batch, self.texts)
         x.grouping = make_grouping(self.policy, x.points, x.point_mask, x.regions)
-        return x, target_poses(batch), {keys.TASK: batch[keys.TASK]}
+        return x, target_poses(batch)
 
 
 def dataset_texts(dataset: ComokDataset) -> list[str]:
@@ -244,7 +243,7 @@ def train(
     config says so (``train.steps`` and ``horizon_changed_at``)."""
     run = Path(out)
     rank, world, device = distributed()
-    start, state, changed = 0, None, None
+    start, state, changed, last = 0, None, None, None
     if resume:
         last = latest_checkpoint(run)
         if last is None:
@@ -274,9 +273,7 @@ def train(
     dataset = ComokDataset(data, loader_cfg)
     if len(dataset) == 0:
         raise InvalidInputError(str(data), "no samples with a label set", "generate data with `comok generate`")
-    texts = TextCache()
-    if state is not None:
-        texts = TextCache.load(latest_checkpoint(run) / ckpt.TEXTS)  # type: ignore[operator]
+    texts = TextCache() if last is None else TextCache.load(last / ckpt.TEXTS)
     texts.add(dataset_texts(dataset))
 
     torch.manual_seed(tc.seed)
@@ -284,9 +281,7 @@ def train(
     ema = copy.deepcopy(model).requires_grad_(False)
     optimizer = torch.optim.AdamW(model.parameters(), lr=tc.lr, weight_decay=tc.weight_decay)
     scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda s: lr_factor(s, tc))
-    if state is not None:
-        last = latest_checkpoint(run)
-        assert last is not None
+    if state is not None and last is not None:
         ckpt.load_weights(model, last / ckpt.RAW_WEIGHTS)
         ckpt.load_weights(ema, last / ckpt.WEIGHTS)
         optimizer.load_state_dict(state["optimizer"])
@@ -311,7 +306,7 @@ def train(
     bar = progress_bar(start, tc.steps, progress and rank == 0)
     stop = tc.steps if max_steps is None else min(tc.steps, start + max_steps)
     step, t_last, seen = start, time.perf_counter(), 0
-    for x, T0, _ in loader:
+    for x, T0 in loader:
         if step >= stop:
             break
         net.train()
