@@ -8,7 +8,11 @@ set, the message lists the valid choices.
     ├── InvalidInputError (also a ValueError)   bad argument, shape, value or transform
     ├── UnknownNameError (also a KeyError)      a name that is not one of the valid choices
     ├── ChainFileError                          a chain file that cannot be read or is invalid
-    └── MissingExtraError (also an ImportError) an optional dependency group is not installed
+    ├── MissingExtraError (also an ImportError) an optional dependency group is not installed
+    └── MotionError                             the arm cannot carry out a target (``kind`` says why)
+        ├── UnreachableError                    no joint configuration reaches the pose
+        ├── InCollisionError                    every configuration that reaches it collides
+        └── NoPathError                         no collision-free path within the time budget
 """
 
 from __future__ import annotations
@@ -89,3 +93,36 @@ class MissingExtraError(ComokError, ImportError):
             f"{feature} needs the optional dependencies of comok[{extra}]; "
             f"install them with: pip install 'comok[{extra}]'"
         )
+
+
+class MotionError(ComokError):
+    """The arm cannot carry out a motion. ``kind`` is one of :data:`MOTION_FAILURES` (the failure
+    taxonomy of the execution benchmark); ``what`` names the target (e.g. ``"stage 2 frame 1"``)."""
+
+    kind = "motion"
+
+    def __init__(self, what: str, detail: str) -> None:
+        self.what, self.detail = what, detail
+        super().__init__(f"{what}: {self.kind.replace('_', ' ')} ({detail})")
+
+
+class UnreachableError(MotionError):
+    """No configuration within the joint limits puts the TCP at the target pose."""
+
+    kind = "unreachable"
+
+
+class InCollisionError(MotionError):
+    """The configurations that reach the target collide with the scene (or the held object does)."""
+
+    kind = "in_collision"
+
+
+class NoPathError(MotionError):
+    """Start and goal are valid but no collision-free path was found within the time budget."""
+
+    kind = "no_path"
+
+
+MOTION_FAILURES = (UnreachableError.kind, InCollisionError.kind, NoPathError.kind)
+"""The kinds of :class:`MotionError`, in the order reports list them."""

@@ -52,15 +52,19 @@ def run_train(args: argparse.Namespace) -> int:
         for k, v in (("steps", args.steps), ("batch_size", args.batch_size), ("workers", args.workers))
         if v is not None
     }
+    workers = None
     if args.resume:
+        # the schedule and the batches come from the checkpoint; the number of loader processes
+        # changes nothing but speed (each batch is drawn from its step's seed), so it may change
         overrides.pop("steps", None)
+        workers = overrides.pop("workers", None)
     if overrides:
         if args.resume:
-            raise InvalidInputError(
-                "--resume", "takes its config from the checkpoint", "drop --steps/--batch-size/--workers"
-            )
+            raise InvalidInputError("--resume", "takes its config from the checkpoint", "drop --batch-size")
         cfg = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, **overrides))
-    run = train(args.data, args.out, cfg, resume=args.resume, progress=not args.no_progress, horizon=horizon)
+    run = train(
+        args.data, args.out, cfg, resume=args.resume, progress=not args.no_progress, horizon=horizon, workers=workers
+    )
     print(f"trained: {run / 'model'} (metrics in {run / 'metrics.jsonl'})")
     return 0
 

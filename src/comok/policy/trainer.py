@@ -235,12 +235,15 @@ def train(
     progress: bool = True,
     max_steps: int | None = None,
     horizon: int | None = None,
+    workers: int | None = None,
 ) -> Path:
     """Train (or resume) a run in ``out``; returns the run folder. ``max_steps`` stops early
     (after that many steps of this call) without changing the schedule, e.g. to test resuming.
     ``horizon`` (with ``resume``) moves the end of the run, and with it the cosine schedule, to
     that many steps: the resumed run is then no longer the uninterrupted one, and the saved
-    config says so (``train.steps`` and ``horizon_changed_at``)."""
+    config says so (``train.steps`` and ``horizon_changed_at``). ``workers`` overrides
+    ``train.workers`` (also on resume: each batch is drawn from its step's seed, so the number of
+    loader processes changes speed only)."""
     run = Path(out)
     rank, world, device = distributed()
     start, state, changed, last = 0, None, None, None
@@ -263,6 +266,8 @@ def train(
     elif latest_checkpoint(run) is not None:
         raise InvalidInputError(str(run), "already holds checkpoints", "pass --resume, or choose a new --out")
     cfg = config or RunConfig()
+    if workers is not None:
+        cfg = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, workers=workers))
     tc = cfg.train
     if tc.batch_size % world:
         raise InvalidInputError("train.batch_size", f"{tc.batch_size} is not divisible by {world} processes")

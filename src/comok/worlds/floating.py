@@ -10,13 +10,14 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Protocol
 
 import numpy as np
 from numpy.typing import NDArray
 
 from comok.action import ActionChain
 from comok.geometry.numpy_api import inverse, so3_log
-from comok.worlds.gripper import GripperHandles, add_parallel_gripper
+from comok.worlds.gripper import GripperHandles, add_parallel_gripper, widest_clear_opening
 from comok.worlds.mj import pos_quat_to_pose, pose_to_pos_quat, require_mujoco
 from comok.worlds.world import World, WorldBuilder
 
@@ -81,6 +82,34 @@ def pose_path(T0: Pose, T1: Pose, steps: int) -> list[tuple[NDArray[np.float64],
     return out
 
 
+def path_steps(T0: Pose, T1: Pose, max_step: float, max_angle: float) -> int:
+    """How many even steps from ``T0`` to ``T1`` keep each within ``max_step`` [m] and ``max_angle`` [rad]."""
+    dist = float(np.linalg.norm(T1[:3, 3] - T0[:3, 3]))
+    angle = float(np.linalg.norm(so3_log(T0[:3, :3].T @ T1[:3, :3])))
+    return max(1, math.ceil(max(dist / max_step, angle / max_angle)))
+
+
+def pose_path_matrices(T0: Pose, T1: Pose, max_step: float, max_angle: float) -> list[Pose]:
+    """Poses ``(4, 4)`` from ``T0`` (excluded) to ``T1`` (included) along :func:`pose_path`, each
+    step at most ``max_step`` [m] and ``max_angle`` [rad]."""
+    out = []
+    for pos, quat in pose_path(T0, T1, path_steps(T0, T1, max_step, max_angle)):
+        out.append(pos_quat_to_pose(pos, quat))
+    return out
+
+
+class HandDriver(Protocol):
+    """What success checks need to move a hand: the floating gripper or an arm's."""
+
+    world: World
+    handles: GripperHandles
+
+    @property
+    def T_w_base_cmd(self) -> Pose: ...
+
+    def move_base(self, T_w_base: Pose, speed_scale: float = 1.0) -> None: ...
+
+
 @dataclass
 class FloatingExecutor:
     """Moves the floating gripper and runs CoMOK chains with it in ``world``.
@@ -121,10 +150,8 @@ class FloatingExecutor:
     def move_base(self, T_w_base: Pose, speed_scale: float = 1.0) -> None:
         """Drive the base in a straight line to ``T_w_base`` at the nominal speeds, then settle briefly."""
         T0 = self.T_w_base_cmd
-        dist = float(np.linalg.norm(T_w_base[:3, 3] - T0[:3, 3]))
-        angle = float(np.linalg.norm(so3_log(T0[:3, :3].T @ T_w_base[:3, :3])))
-        duration = max(dist / LINEAR_SPEED, angle / ANGULAR_SPEED) / speed_scale
-        steps = max(1, math.ceil(duration / self.world.model.opt.timestep))
+        dt = self.world.model.opt.timestep
+        steps = path_steps(T0, T_w_base, LINEAR_SPEED * speed_scale * dt, ANGULAR_SPEED * speed_scale * dt)
         d = self.world.data
         for pos, quat in pose_path(T0, T_w_base, steps):
             d.mocap_pos[self._mocap] = pos
@@ -145,31 +172,21 @@ class FloatingExecutor:
 
     def grip(self, close: bool, settle: float = 0.4, opening: float | None = None) -> None:
         """Close (or open, to ``opening`` [m] if given) the fingers and wait ``settle`` [s]."""
-        ctrl = self.handles.closed_ctrl if close else self.handles.open_ctrl if opening is None else opening
-        if not close and self.on_grip is not None:
-            self.on_grip(False)
-        self.world.data.ctrl[self._act] = ctrl
-        self.world.step(int(settle / self.world.model.opt.timestep))
-        if close and self.on_grip is not None:
-            self.on_grip(True)
+        actuate_gripper(self.world, self._act, self.handles, close, settle, opening, self.on_grip)
 
     def preshape(self, T_w_base: Pose, margin: float = 0.004) -> float:
-        """The widest opening [m] (in 5 mm steps, minus ``margin``) at which the fingers do not
-        penetrate anything with the base at ``T_w_base``: the pre-grasp width for that grasp."""
+        """The pre-grasp opening [m] for a grasp with the base at ``T_w_base`` (see
+        :func:`~comok.worlds.gripper.widest_clear_opening`)."""
         mujoco = require_mujoco()
         check = self.world.scratch()
         check.set_pose(self.handles.base_body, T_w_base)
         m, d = check.model, check.data
         adr = [m.jnt_qposadr[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, j)] for j in self.handles.finger_joints]
-        ids = {int(mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, g)) for g in self.handles.geoms}
-        top = self.handles.open_ctrl
-        for opening in np.arange(top, 0.0, -0.005):
+
+        def place(opening: float) -> None:
             d.qpos[adr] = opening / 2
-            mujoco.mj_forward(m, d)
-            hits = [d.contact[i] for i in range(d.ncon) if (d.contact[i].geom1 in ids) != (d.contact[i].geom2 in ids)]
-            if not any(c.dist < 0 for c in hits):
-                return float(max(opening - margin, 0.0)) if opening < top else float(top)
-        return 0.0
+
+        return widest_clear_opening(m, d, self.handles, place, margin)
 
     def retreat(self, distance: float = 0.10) -> None:
         """Back off ``distance`` [m] along the approach axis (-z of the gripper)."""
@@ -196,6 +213,26 @@ class FloatingExecutor:
             elif last_of_hold:
                 self.grip(close=False, opening=release_opening)
                 self.retreat()
+
+
+def actuate_gripper(
+    world: World,
+    actuator: int,
+    handles: GripperHandles,
+    close: bool,
+    settle: float = 0.4,
+    opening: float | None = None,
+    on_grip: Callable[[bool], None] | None = None,
+) -> None:
+    """Close (or open, to ``opening`` [m] if given) the gripper driven by actuator id ``actuator``
+    and simulate ``settle`` [s]; ``on_grip(False)`` runs before opening, ``on_grip(True)`` after closing."""
+    ctrl = handles.closed_ctrl if close else handles.open_ctrl if opening is None else opening
+    if not close and on_grip is not None:
+        on_grip(False)
+    world.data.ctrl[actuator] = ctrl
+    world.step(int(settle / world.model.opt.timestep))
+    if close and on_grip is not None:
+        on_grip(True)
 
 
 def lead_in(T_w_seq: Pose, distance: float = LEAD_IN) -> Pose:

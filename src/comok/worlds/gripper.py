@@ -21,6 +21,7 @@ options; :func:`configure_grasp_contacts` sets world options under which held ob
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -220,6 +221,31 @@ def gripper_opening(model: Any, data: Any, handles: GripperHandles) -> float:
             )
         total += float(data.qpos[model.jnt_qposadr[jid]])
     return total
+
+
+def widest_clear_opening(model: Any, data: Any, handles: GripperHandles, place: Callable[[float], None],
+                         margin: float = 0.004) -> float:  # fmt: skip
+    """The widest opening [m] (in 5 mm steps, minus ``margin``) at which the fingers touch nothing
+    outside the robot: the pre-grasp width for a grasp. ``place(opening)`` must put the hand at the
+    grasp and set the finger joints to ``opening`` (in ``model`` / ``data``)."""
+    mujoco = require_mujoco()
+    ids = {int(mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, g)) for g in handles.geoms}
+    own_root = int(model.body_rootid[mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, handles.base_body)])
+    top = handles.open_ctrl
+    for opening in np.arange(top, 0.0, -0.005):
+        place(float(opening))
+        mujoco.mj_forward(model, data)
+        for i in range(data.ncon):
+            c = data.contact[i]
+            g1, g2 = int(c.geom[0]), int(c.geom[1])
+            if (g1 in ids) == (g2 in ids) or c.dist >= 0:
+                continue
+            other = g2 if g1 in ids else g1
+            if int(model.body_rootid[model.geom_bodyid[other]]) != own_root:
+                break  # a finger touches the scene at this opening
+        else:
+            return float(max(opening - margin, 0.0)) if opening < top else float(top)
+    return 0.0
 
 
 def configure_grasp_contacts(spec: Any, impratio: float = 10.0) -> None:

@@ -52,6 +52,11 @@ HOME_QPOS = (-0.300735, -1.714966, 1.787674, -1.643504, -1.570796, 1.270061)
 approach axis -z (pointing down at the table), fingers closing along the world y axis (``T_w_tcp`` rotation
 ``diag(-1, 1, -1)``). Found once by IK and rounded to 1e-6 rad."""
 
+PARK_QPOS = (HOME_QPOS[0] + math.pi, *HOME_QPOS[1:])
+"""Where the arm waits while the scene is observed [rad]: home turned by pi about the base's z, so
+the TCP is at (-0.45, 0, 0.35) [m] in the base frame, behind the base and out of the workspace
+cameras' view."""
+
 SCENE_CAMERA_EYE = (1.25, 0.55, 0.75)
 """Scene camera position [m] in the robot base frame."""
 SCENE_CAMERA_TARGET = (0.5, 0.0, 0.1)
@@ -155,10 +160,14 @@ class RobotSpec:
 
     def set_home(self, model: Any, data: Any) -> None:
         """Put the arm at rest at ``home_qpos``, command it to stay there with the gripper open; runs ``mj_forward``."""
+        self.hold(model, data, self.home_qpos)
+
+    def hold(self, model: Any, data: Any, q: Sequence[float]) -> None:
+        """Put the arm at rest at ``q`` [rad], command it to stay there with the gripper open; runs ``mj_forward``."""
         mujoco = require_mujoco()
-        data.qpos[self.qpos_indices(model)] = self.home_qpos
+        data.qpos[self.qpos_indices(model)] = q
         data.qvel[self.dof_indices(model)] = 0.0
-        data.ctrl[self.actuator_ids(model)] = self.home_qpos
+        data.ctrl[self.actuator_ids(model)] = q
         data.ctrl[_id(model, "actuator", self.gripper_actuator)] = self.gripper_open_ctrl
         mujoco.mj_forward(model, data)
 

@@ -16,7 +16,9 @@ from numpy.typing import NDArray
 from comok.errors import InvalidInputError
 from comok.sensors import Camera, DepthNoise, PointCloud, points_from_depth
 from comok.worlds.assets import ObjectAsset
+from comok.worlds.gripper import GripperHandles
 from comok.worlds.mj import pos_mat_to_pose, pose_to_pos_quat, require_mujoco
+from comok.worlds.robot import PARK_QPOS, RobotSpec, add_default_robot
 from comok.worlds.sensing import render_depth
 
 Pose = NDArray[np.float64]
@@ -26,6 +28,7 @@ TABLE_CENTER = (0.45, 0.0)
 TABLE = "table"
 OBJECT_GROUP = 2  # geom group of task objects; 1 = robot / gripper, 0 = table and scenery
 TIMESTEP = 0.002
+GRIPPER_BASE = "gripper/base"  # name suffix of a gripper's base body (floating or on an arm)
 
 
 @dataclass
@@ -35,6 +38,7 @@ class WorldBuilder:
     spec: Any = field(default_factory=lambda: require_mujoco().MjSpec())
     assets: dict[str, ObjectAsset] = field(default_factory=dict)
     free: dict[str, bool] = field(default_factory=dict)
+    robot: RobotSpec | None = None
 
     def __post_init__(self) -> None:
         mujoco = require_mujoco()
@@ -57,13 +61,23 @@ class WorldBuilder:
         self.assets[name] = asset
         self.free[name] = free
 
+    def add_robot(self) -> GripperHandles:
+        """Add the default arm with its gripper, its base at the world origin (on the table top,
+        behind the workspace); the compiled world holds it parked at :data:`PARK_QPOS`."""
+        if self.robot is not None:
+            raise InvalidInputError("robot", "this world already has a robot", "add one robot per world")
+        self.robot, handles = add_default_robot(self.spec)
+        return handles
+
     def compile(self) -> World:
-        """Compile the spec into a :class:`World` (forward kinematics done)."""
+        """Compile the spec into a :class:`World` (forward kinematics done, an arm parked)."""
         mujoco = require_mujoco()
         model = self.spec.compile()
         data = mujoco.MjData(model)
+        if self.robot is not None:
+            self.robot.hold(model, data, PARK_QPOS)
         mujoco.mj_forward(model, data)
-        return World(model, data, dict(self.assets), dict(self.free))
+        return World(model, data, dict(self.assets), dict(self.free), self.robot)
 
 
 @dataclass
@@ -74,6 +88,8 @@ class World:
     data: Any
     objects: dict[str, ObjectAsset]
     free: dict[str, bool]
+    robot: RobotSpec | None = None
+    _owners: list[str] | None = field(default=None, init=False, repr=False)
 
     def body_id(self, name: str) -> int:
         """MuJoCo body id of ``name``; raises listing the bodies."""
@@ -110,8 +126,10 @@ class World:
         data.qpos[:] = self.data.qpos
         data.mocap_pos[:] = self.data.mocap_pos
         data.mocap_quat[:] = self.data.mocap_quat
+        data.ctrl[:] = self.data.ctrl
+        data.eq_active[:] = self.data.eq_active
         mujoco.mj_forward(self.model, data)
-        return World(self.model, data, self.objects, self.free)
+        return World(self.model, data, self.objects, self.free, self.robot)
 
     def penetrating(self, a: str, b: str | Iterable[str], tol: float = 1e-4) -> bool:
         """True when root body ``a`` penetrates ``b`` by more than ``tol`` [m] (after ``mj_forward``)."""
@@ -132,13 +150,19 @@ class World:
         require_mujoco().mj_step(self.model, self.data, nstep=n)
 
     def geom_body_names(self) -> list[str]:
-        """Instance name of each geom's root body (``(ngeom,)``): the body directly under the world."""
-        names = []
-        for g in range(self.model.ngeom):
-            b = int(self.model.geom_bodyid[g])
-            root = int(self.model.body_rootid[b])
-            names.append(self.model.body(root).name if root != 0 else self.model.geom(g).name)
-        return names
+        """Instance name of each geom (``(ngeom,)``): its root body (the body directly under the
+        world), except that an arm's gripper is an instance of its own (its base body's name, as
+        the floating gripper's), not part of the arm; world geoms are named by themselves."""
+        if self._owners is None:
+            m = self.model
+            names = []
+            for g in range(m.ngeom):
+                b = int(m.geom_bodyid[g])
+                while b != 0 and int(m.body_parentid[b]) != 0 and not m.body(b).name.endswith(GRIPPER_BASE):
+                    b = int(m.body_parentid[b])
+                names.append(m.body(b).name if b != 0 else m.geom(g).name)
+            self._owners = names
+        return list(self._owners)
 
     def flex_names(self) -> list[str]:
         """Instance name of each flex (``(nflex,)``): its name up to the first ``/`` (the prefix it

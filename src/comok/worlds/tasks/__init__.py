@@ -3,7 +3,7 @@
 Each task module defines::
 
     TASK: str                                    # one of comok.tasks.TASK_NAMES
-    def sample(seed: int, split: str = "heldout", gripper: bool = True) -> TaskScene
+    def sample(seed: int, split: str = "heldout", gripper: bool = True, arm: bool = False) -> TaskScene
     def ground_truth(scene: TaskScene) -> list[ActionChain]     # the full valid set
     def check_success(scene: TaskScene, executor: FloatingExecutor) -> CheckResult
     def perturb(chain: ActionChain, rng: np.random.Generator) -> ActionChain  # a wrong chain
@@ -31,9 +31,10 @@ def task_module(task: str) -> ModuleType:
     return importlib.import_module(f"comok.worlds.tasks.{TASK_MODULES[task]}")
 
 
-def sample_scene(task: str, seed: int, split: str = "heldout", gripper: bool = True) -> TaskScene:
-    """Scene ``seed`` of ``task`` on ``split`` instances."""
-    scene: TaskScene = task_module(task).sample(seed, split, gripper)
+def sample_scene(task: str, seed: int, split: str = "heldout", gripper: bool = True, arm: bool = False) -> TaskScene:
+    """Scene ``seed`` of ``task`` on ``split`` instances; with ``arm`` the arm (parked) instead of
+    the floating gripper: the same objects at the same poses."""
+    scene: TaskScene = task_module(task).sample(seed, split, gripper, arm)
     return scene
 
 

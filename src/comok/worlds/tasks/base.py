@@ -11,8 +11,9 @@ from numpy.typing import NDArray
 
 from comok.action import ActionChain
 from comok.errors import InvalidInputError
+from comok.worlds.floating import add_floating_gripper
 from comok.worlds.gripper import GripperHandles
-from comok.worlds.world import World
+from comok.worlds.world import World, WorldBuilder
 
 Pose = NDArray[np.float64]
 
@@ -37,8 +38,8 @@ class TaskScene:
         task: Task name (one of :data:`comok.tasks.TASK_NAMES`).
         seed: The scene seed; with ``split`` it reproduces the scene exactly.
         split: ``"train"`` or ``"heldout"`` (which object instances were drawn).
-        world: The compiled world (with the floating gripper if requested).
-        gripper: The floating gripper's handles, or None.
+        world: The compiled world (with the floating gripper or the arm, ``world.robot``, if requested).
+        gripper: The handles of the floating gripper or of the arm's gripper, or None.
         task_text: The global task sentence.
         stage_texts: One sub-task sentence per stage.
         manipulated: Instance name moved in each stage (``"gripper"`` for gripper stages).
@@ -58,9 +59,22 @@ class TaskScene:
     info: dict[str, Any] = field(default_factory=dict)
 
     def require_gripper(self) -> GripperHandles:
+        """The floating gripper (ground truth and the expert need it to teleport the hand)."""
+        if self.world.robot is not None:
+            raise InvalidInputError(
+                "scene", "this scene holds the arm, not the floating gripper", "sample it with arm=False"
+            )
         if self.gripper is None:
             raise InvalidInputError("scene", "this scene was built without the floating gripper", "pass gripper=True")
         return self.gripper
+
+
+def add_hand(builder: WorldBuilder, gripper: bool, arm: bool) -> GripperHandles | None:
+    """The hand of a scene: the arm with its gripper (``arm``; its gripper's handles are returned),
+    else the floating gripper (``gripper``), else none."""
+    if arm:
+        return builder.add_robot()
+    return add_floating_gripper(builder) if gripper else None
 
 
 def check_twice(scene: TaskScene, state: Callable[[TaskScene], CheckResult], first_wait: float) -> CheckResult:

@@ -62,11 +62,11 @@ from comok.action.examples import rotation, translation
 from comok.errors import InvalidInputError
 from comok.geometry.numpy_api import inverse
 from comok.worlds.assets import frame_from_axes
-from comok.worlds.floating import FloatingExecutor, add_floating_gripper, current_tcp, lead_in
+from comok.worlds.floating import FloatingExecutor, current_tcp, lead_in
 from comok.worlds.gripper import GripperHandles
 from comok.worlds.mj import require_mujoco
 from comok.worlds.objects import clamps, num_instances, ropes
-from comok.worlds.tasks.base import CheckResult, Pose, TaskScene, check_seed
+from comok.worlds.tasks.base import CheckResult, Pose, TaskScene, add_hand, check_seed
 from comok.worlds.tasks.grasping import pregrasp_pose
 from comok.worlds.world import TABLE, World, WorldBuilder
 
@@ -89,7 +89,7 @@ SETTLE_STEPS = 300  # steps the rope settles on the table after the scene is bui
 ROPE_CONTYPE = 2  # collision bit of the rope; the pads' contype (0) leaves it out, conaffinity stays 1
 
 
-def sample(seed: int, split: str = "heldout", gripper: bool = True) -> TaskScene:
+def sample(seed: int, split: str = "heldout", gripper: bool = True, arm: bool = False) -> TaskScene:
     """A reproducible scene: one rope arc on the table, one static clamp, optional floating gripper."""
     seed = check_seed(seed)
     rng = np.random.default_rng([seed, 13])
@@ -106,7 +106,7 @@ def sample(seed: int, split: str = "heldout", gripper: bool = True) -> TaskScene
     rope = ropes.add_rope(builder.spec, ROPE, params, start, points[1] - points[0])
     builder.spec.flex(rope.flex_name).contype = ROPE_CONTYPE
     builder.spec.geom(f"{TABLE}/top").friction = [ROPE_FRICTION, 0.005, 0.0001]
-    handles = add_floating_gripper(builder) if gripper else None
+    handles = add_hand(builder, gripper, arm)
     grasp = None
     if handles is not None:
         for pad in handles.pad_geoms:
@@ -177,19 +177,19 @@ def rope_points(world: World, rope: ropes.RopeHandles) -> NDArray[np.float64]:
 def _finger_extent(world: World, handles: GripperHandles) -> tuple[float, float]:
     """``(reach, half_length)`` [m] of the fingers in the TCP frame: how far they reach past the TCP
     along the approach axis z, and their half-length along x (the rope's direction in a grasp)."""
-    check = world.scratch()
-    check.set_pose(handles.base_body, inverse(np.asarray(handles.T_base_tcp)))  # TCP at the world origin
-    m, d = check.model, check.data
-    base = check.body_id(handles.base_body)
+    m, d = world.model, world.data
+    base = world.body_id(handles.base_body)
+    T_tcp_w = inverse(current_tcp(world, handles))  # measured in the TCP frame, wherever the hand is
     reach = half_length = 0.0
     for name in handles.geoms:
         g = m.geom(name).id
         if int(m.geom_bodyid[g]) == base:
             continue  # palm, mount, camera: not fingers
-        R = d.geom_xmat[g].reshape(3, 3)
+        R = T_tcp_w[:3, :3] @ d.geom_xmat[g].reshape(3, 3)
+        p = T_tcp_w[:3, :3] @ d.geom_xpos[g] + T_tcp_w[:3, 3]
         extent = np.abs(R) @ m.geom_size[g]  # boxes: half-extents along the TCP axes
-        reach = max(reach, float(d.geom_xpos[g][2] + extent[2]))
-        half_length = max(half_length, float(abs(d.geom_xpos[g][0]) + extent[0]))
+        reach = max(reach, float(p[2] + extent[2]))
+        half_length = max(half_length, float(abs(p[0]) + extent[0]))
     return reach, half_length
 
 

@@ -28,7 +28,7 @@ import numpy as np
 
 from comok.action import ActionChain, Stage
 from comok.action.examples import translation
-from comok.worlds.floating import FloatingExecutor, add_floating_gripper, lead_in
+from comok.worlds.floating import HandDriver, lead_in
 from comok.worlds.gripper import GripperHandles
 from comok.worlds.objects import get_asset, num_instances
 from comok.worlds.tasks.antipodal import (
@@ -39,7 +39,7 @@ from comok.worlds.tasks.antipodal import (
     resting_pose,
     verified_grasps,
 )
-from comok.worlds.tasks.base import CheckResult, Pose, TaskScene, check_seed
+from comok.worlds.tasks.base import CheckResult, Pose, TaskScene, add_hand, check_seed
 from comok.worlds.tasks.grasping import lift_and_shake, pregrasp_pose
 from comok.worlds.world import World, WorldBuilder
 
@@ -52,7 +52,7 @@ SHIFT = 0.03  # [m] sideways shift of the perturbed grasp, along the closing axi
 BACK = 0.06  # [m] and back along its approach
 
 
-def sample(seed: int, split: str = "heldout", gripper: bool = True) -> TaskScene:
+def sample(seed: int, split: str = "heldout", gripper: bool = True, arm: bool = False) -> TaskScene:
     """A reproducible scene: one object at a random resting pose, optional floating gripper.
 
     ``info``: ``family``, ``index``, ``face`` (its resting frame), ``object`` (its instance name, the
@@ -68,7 +68,7 @@ def sample(seed: int, split: str = "heldout", gripper: bool = True) -> TaskScene
     T_w_obj = resting_pose(rests[face], rng.uniform(0.38, 0.6), rng.uniform(-0.2, 0.2), rng.uniform(-math.pi, math.pi))
     builder = WorldBuilder()
     builder.add_object(family, asset, T_w_obj)
-    handles = add_floating_gripper(builder) if gripper else None
+    handles = add_hand(builder, gripper, arm)
     world = builder.compile()
     world.step(SETTLE_STEPS)
     info = {"family": family, "index": index, "face": face, "object": family, "T_w_obj": world.pose(family)}
@@ -128,7 +128,7 @@ def ground_truth(scene: TaskScene) -> list[ActionChain]:
     return [ActionChain((grasp_stage(scene.stage_texts[0], T_w_tcp),)) for _, T_w_tcp in feasible]
 
 
-def check_success(scene: TaskScene, executor: FloatingExecutor) -> CheckResult:
+def check_success(scene: TaskScene, executor: HandDriver) -> CheckResult:
     """With the fingers closed after the chain: lift, shake, and the object must stay in hand."""
     return lift_and_shake(executor, scene.info["object"])
 

@@ -19,7 +19,7 @@ from numpy.typing import NDArray
 from comok.action.examples import rotation, translation
 from comok.geometry.numpy_api import inverse
 from comok.worlds.assets import ObjectAsset
-from comok.worlds.floating import FloatingExecutor, add_floating_gripper, attach_offset
+from comok.worlds.floating import FloatingExecutor, HandDriver, add_floating_gripper, attach_offset
 from comok.worlds.mj import require_mujoco
 from comok.worlds.tasks.base import CheckResult
 from comok.worlds.tasks.cache import Arrays, decode_results, disk_cached, encode_results
@@ -52,7 +52,7 @@ def mug_rim_grasps(asset: ObjectAsset, n_azimuth: int = 24, depth: float = 0.012
     return np.stack(grasps)
 
 
-def lift_and_shake(executor: FloatingExecutor, obj: str) -> CheckResult:
+def lift_and_shake(executor: HandDriver, obj: str) -> CheckResult:
     """With the object grasped: lift it, shake it about two axes, and check it is still held."""
     world = executor.world
     before = attach_offset(world, executor.handles, obj)

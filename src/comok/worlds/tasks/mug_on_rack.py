@@ -20,10 +20,10 @@ from comok.action import ActionChain, Stage
 from comok.action.examples import rotation, translation
 from comok.geometry.numpy_api import inverse
 from comok.worlds.assets import frame_from_axes
-from comok.worlds.floating import FloatingExecutor, add_floating_gripper, lead_in
+from comok.worlds.floating import FloatingExecutor, lead_in
 from comok.worlds.objects import get_asset, num_instances
 from comok.worlds.objects.mugs import in_handle_hole
-from comok.worlds.tasks.base import CheckResult, Pose, TaskScene, check_seed, check_twice
+from comok.worlds.tasks.base import CheckResult, Pose, TaskScene, add_hand, check_seed, check_twice
 from comok.worlds.tasks.grasping import pregrasp_pose, verified_mug_grasps
 from comok.worlds.world import WorldBuilder
 
@@ -36,7 +36,7 @@ STICK_OFFSETS = (0.02, 0.0, -0.03)
 SETTLE = 2.0  # [s] after release before checking
 
 
-def sample(seed: int, split: str = "heldout", gripper: bool = True) -> TaskScene:
+def sample(seed: int, split: str = "heldout", gripper: bool = True, arm: bool = False) -> TaskScene:
     """A reproducible scene: one mug on the table, one rack, optional floating gripper."""
     seed = check_seed(seed)
     rng = np.random.default_rng([seed, 7])
@@ -50,7 +50,7 @@ def sample(seed: int, split: str = "heldout", gripper: bool = True) -> TaskScene
     builder = WorldBuilder()
     builder.add_object(MUG, mug, T_w_mug)
     builder.add_object(RACK, rack, T_w_rack, free=False)
-    handles = add_floating_gripper(builder) if gripper else None
+    handles = add_hand(builder, gripper, arm)
     world = builder.compile()
     world.step(100)  # let the mug settle on the table
     info = {

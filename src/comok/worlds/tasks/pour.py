@@ -47,10 +47,10 @@ from comok.action import ActionChain, Stage
 from comok.action.examples import rotation, translation
 from comok.errors import InvalidInputError
 from comok.worlds.assets import frame_from_axes
-from comok.worlds.floating import FloatingExecutor, add_floating_gripper, lead_in, pose_path
+from comok.worlds.floating import FloatingExecutor, lead_in, pose_path
 from comok.worlds.mj import pos_quat_to_pose, pose_to_pos_quat, require_mujoco
 from comok.worlds.objects import get_asset, num_instances
-from comok.worlds.tasks.base import CheckResult, Pose, TaskScene, check_seed
+from comok.worlds.tasks.base import CheckResult, Pose, TaskScene, add_hand, check_seed
 from comok.worlds.tasks.grasping import pregrasp_pose, verified_mug_grasps
 from comok.worlds.world import TABLE, World, WorldBuilder
 
@@ -84,7 +84,9 @@ PERTURB_SHIFT, PERTURB_TILT = 0.10, math.radians(40.0)  # [m], [rad]
 PERTURB_MODES = ("shift", "tilt")
 
 
-def sample(seed: int, split: str = "heldout", gripper: bool = True, *, liquid: bool = True) -> TaskScene:
+def sample(
+    seed: int, split: str = "heldout", gripper: bool = True, arm: bool = False, *, liquid: bool = True
+) -> TaskScene:
     """A reproducible scene: a mug (with :data:`NUM_DROPS` drops if ``liquid``) and a fixed container
     on the table, optional floating gripper. ``info["monitor"]`` is the scene's :class:`PourMonitor`,
     sampling the world every :data:`MONITOR_EVERY` steps from then on."""
@@ -105,7 +107,7 @@ def sample(seed: int, split: str = "heldout", gripper: bool = True, *, liquid: b
     builder.add_object(MUG, mug, T_w_mug)
     builder.add_object(CONTAINER, container, T_w_container, free=False)
     drops = _add_drops(builder, mug.params, T_w_mug) if liquid else []
-    handles = add_floating_gripper(builder) if gripper else None
+    handles = add_hand(builder, gripper, arm)
     world = builder.compile()
     world.step(300)  # let the mug and the drops settle
     T_w_opening = T_w_container @ container.frame("opening")[0]

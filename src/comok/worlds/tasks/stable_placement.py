@@ -39,11 +39,11 @@ from numpy.typing import NDArray
 from comok.action import ActionChain, Stage
 from comok.action.examples import rotation, translation
 from comok.worlds.assets import ObjectAsset
-from comok.worlds.floating import FloatingExecutor, add_floating_gripper
+from comok.worlds.floating import FloatingExecutor
 from comok.worlds.gripper import GripperHandles
 from comok.worlds.objects import get_asset, num_instances
 from comok.worlds.tasks.antipodal import GripperProbe, resting_pose, rigid_inverse, verified_grasps
-from comok.worlds.tasks.base import CheckResult, Pose, TaskScene, check_seed, check_twice
+from comok.worlds.tasks.base import CheckResult, Pose, TaskScene, add_hand, check_seed, check_twice
 from comok.worlds.tasks.grasp import executor_opening, feasible_grasps, grasp_stage
 from comok.worlds.world import TABLE, World, WorldBuilder
 
@@ -107,7 +107,7 @@ def centred_rest(asset: ObjectAsset, T_obj_rest: Pose) -> Pose:
     return T_obj_rest @ translation(float(c_rest[0]), float(c_rest[1]), 0.0)
 
 
-def sample(seed: int, split: str = "heldout", gripper: bool = True) -> TaskScene:
+def sample(seed: int, split: str = "heldout", gripper: bool = True, arm: bool = False) -> TaskScene:
     """A reproducible scene: the object, up to :data:`NUM_OBSTACLES` obstacles, optional gripper.
 
     ``info``: ``family``, ``index``, ``face`` (its resting frame), ``object`` (its instance name, the
@@ -141,7 +141,7 @@ def sample(seed: int, split: str = "heldout", gripper: bool = True) -> TaskScene
                 placed.append((f"obstacle{k}", obstacle, T_w_obs))
                 discs.append((ox, oy, r))
                 break
-    world, handles = _build(family, asset, T_w_obj, placed, gripper)
+    world, handles = _build(family, asset, T_w_obj, placed, gripper, arm)
     info = {
         "family": family,
         "index": index,
@@ -159,13 +159,18 @@ def sample(seed: int, split: str = "heldout", gripper: bool = True) -> TaskScene
 
 
 def _build(
-    family: str, asset: ObjectAsset, T_w_obj: Pose, placed: list[tuple[str, ObjectAsset, Pose]], gripper: bool
+    family: str,
+    asset: ObjectAsset,
+    T_w_obj: Pose,
+    placed: list[tuple[str, ObjectAsset, Pose]],
+    gripper: bool,
+    arm: bool,
 ) -> tuple[World, GripperHandles | None]:
     builder = WorldBuilder()
     builder.add_object(family, asset, T_w_obj)
     for name, obstacle, T_w_obs in placed:
         builder.add_object(name, obstacle, T_w_obs)
-    handles = add_floating_gripper(builder) if gripper else None
+    handles = add_hand(builder, gripper, arm)
     world = builder.compile()
     world.step(SETTLE_STEPS)  # the obstacles drop the last 3 mm and everything settles
     return world, handles

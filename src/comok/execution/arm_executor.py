@@ -1,0 +1,111 @@
+"""The position-controlled arm follows a :class:`~comok.planning.chain_motion.ChainPlan` in MuJoCo.
+
+Each joint path is time-parameterised (:func:`~comok.planning.motion.time_parameterize`: free moves
+at ``velocity``, straight moves at ``cartesian_velocity``) and streamed as joint position targets,
+one per physics step; after each path the arm is given up to :data:`SETTLE_MAX` [s] to come to rest
+on the last target. Gripper segments close or open the fingers (with the scene's ``on_grip``
+callback, e.g. the rope grasp).
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+from comok.geometry.numpy_api import inverse
+from comok.planning.arm import ArmScene
+from comok.planning.chain_motion import ChainPlan, Segment
+from comok.planning.ik import IKSolver
+from comok.planning.motion import MotionConfig, plan_cartesian, time_parameterize
+from comok.worlds.floating import actuate_gripper
+from comok.worlds.gripper import GripperHandles
+from comok.worlds.mj import require_mujoco
+from comok.worlds.robot import RobotSpec
+from comok.worlds.world import World
+
+Pose = NDArray[np.float64]
+SETTLE_MAX = 0.5  # [s]
+SETTLE_TOL = 2e-3  # [rad]
+
+
+@dataclass
+class ArmExecutor:
+    """Runs plans with the arm of ``arm.world``; ``sim_seconds`` accumulates simulated time.
+
+    Also drives the hand like the floating gripper does (:class:`~comok.worlds.floating.HandDriver`:
+    ``T_w_base_cmd``, ``move_base``), so success checks that move the hand (lift and shake) run
+    with the arm too; those moves are straight TCP moves planned with ``ik``.
+    """
+
+    arm: ArmScene
+    ik: IKSolver
+    config: MotionConfig = field(default_factory=MotionConfig)
+    on_grip: Callable[[bool], None] | None = None
+    sim_seconds: float = 0.0
+
+    def __post_init__(self) -> None:
+        mujoco = require_mujoco()
+        self.world: World = self.arm.world
+        self.robot: RobotSpec = self.arm.robot
+        self.handles: GripperHandles = self.arm.gripper
+        m = self.world.model
+        self._act = self.robot.actuator_ids(m)
+        self._qadr = self.robot.qpos_indices(m)
+        self._grip = int(mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_ACTUATOR, self.robot.gripper_actuator))
+        self.dt = float(m.opt.timestep)
+        self.q_cmd = self.world.data.qpos[self._qadr].astype(np.float64)
+
+    @property
+    def T_w_base_cmd(self) -> Pose:
+        """The gripper base pose at the commanded joint values."""
+        T: Pose = self.arm.tcp_pose(self.q_cmd) @ inverse(np.asarray(self.handles.T_base_tcp))
+        return T
+
+    def move_base(self, T_w_base: Pose, speed_scale: float = 1.0) -> None:
+        """Straight move of the gripper base to ``T_w_base`` (raises a MotionError if the arm cannot)."""
+        self.arm.refresh()
+        T_w_tcp = T_w_base @ np.asarray(self.handles.T_base_tcp)
+        path = plan_cartesian(self.arm, self.ik, self.q_cmd, T_w_tcp, None, self.config, what="hand move")
+        self.follow(path, self.config.cartesian_velocity * speed_scale)
+
+    def _step(self, n: int = 1) -> None:
+        self.world.step(n)
+        self.sim_seconds += n * self.dt
+
+    def follow(self, path: np.ndarray, velocity: float) -> None:
+        """Stream the time-parameterised ``path`` ``(M, dof)`` as position targets, then settle."""
+        d = self.world.data
+        for q in time_parameterize(path, velocity, self.config.acceleration, self.dt):
+            d.ctrl[self._act] = q
+            self._step()
+        target = np.asarray(path[-1])
+        self.q_cmd = target.copy()
+        for _ in range(int(SETTLE_MAX / self.dt)):
+            if float(np.max(np.abs(d.qpos[self._qadr] - target))) < SETTLE_TOL:
+                break
+            self._step()
+
+    def grip(self, close: bool, opening: float | None = None, settle: float = 0.4) -> None:
+        before = self.world.data.time
+        actuate_gripper(self.world, self._grip, self.handles, close, settle, opening, self.on_grip)
+        self.sim_seconds += float(self.world.data.time - before)
+
+    def run_segment(self, segment: Segment) -> None:
+        if segment.kind == "close":
+            self.grip(close=True)
+        elif segment.kind == "open":
+            self.grip(close=False, opening=segment.opening)
+        elif segment.path is not None:
+            cfg = self.config
+            self.follow(segment.path, cfg.velocity if segment.kind == "free" else cfg.cartesian_velocity)
+
+    def execute(self, plan: ChainPlan) -> float:
+        """Run every segment of ``plan``; returns the wall time [s]."""
+        start = time.perf_counter()
+        for segment in plan.segments:
+            self.run_segment(segment)
+        return time.perf_counter() - start
