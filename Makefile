@@ -14,7 +14,7 @@ $(BIN)/python:
 # local CPU build instead of resolving a CUDA one.
 $(STAMP): pyproject.toml | $(BIN)/python
 	$(BIN)/python -m pip install --quiet torch==2.13.0
-	$(BIN)/python -m pip install --quiet -e '.[sim,data,language,test]'
+	$(BIN)/python -m pip install --quiet -e '.[sim,data,language,video,test]'
 	touch $(STAMP)
 
 install: $(STAMP)

@@ -16,8 +16,8 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
-from typing import Any
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -45,12 +45,12 @@ class IKConfig:
         seed: Seed of the random restarts.
     """
 
-    max_iterations: int = 30
+    max_iterations: int = 60
     position_tolerance: float = 5e-4
     rotation_tolerance: float = 5e-3
     restarts: int = 12
     posture_cost: float = 1e-3
-    damping: float = 1e-6
+    damping: float = 1e-2
     seed: int = 0
 
     def __post_init__(self) -> None:

@@ -210,7 +210,7 @@ def time_parameterize(path: Joints, velocity: float, acceleration: float, dt: fl
     import toppra.algorithm
     import toppra.constraint
 
-    pts = densify(np.asarray(path, np.float64), 0.05)
+    pts: Joints = densify(np.asarray(path, np.float64), 0.05)
     keep = np.concatenate([[True], np.linalg.norm(np.diff(pts, axis=0), axis=1) > 1e-9])
     pts = pts[keep]
     if len(pts) < 2:

@@ -10,6 +10,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from comok.errors import InvalidInputError, MissingExtraError
 from comok.fileio import atomic_write_bytes
 from comok.worlds.mj import require_mujoco
 from comok.worlds.world import World
@@ -79,3 +80,43 @@ class Recorder:
         buf = io.BytesIO()
         images[0].save(buf, format="GIF", save_all=True, append_images=images[1:], duration=int(1000 / fps), loop=0)
         return atomic_write_bytes(path, buf.getvalue())
+
+    def save_mp4(self, path: str | Path, fps: float = 10.0) -> Path | None:
+        """Write the frames as an H.264 MP4 atomically (needs the ``video`` extra); None if nothing was recorded."""
+        if not self.frames:
+            return None
+        try:
+            import av
+        except ImportError:
+            raise MissingExtraError("MP4 rendering", "video") from None
+        buf = io.BytesIO()
+        container = av.open(buf, mode="w", format="mp4")
+        stream = container.add_stream("libx264" if "libx264" in av.codecs_available else "mpeg4", rate=round(fps))
+        height, width = self.frames[0].shape[:2]
+        stream.width, stream.height, stream.pix_fmt = width - width % 2, height - height % 2, "yuv420p"
+        for frame in self.frames:
+            image = av.VideoFrame.from_ndarray(frame[: stream.height, : stream.width], format="rgb24")
+            for packet in stream.encode(image):
+                container.mux(packet)
+        for packet in stream.encode():
+            container.mux(packet)
+        container.close()
+        return atomic_write_bytes(path, buf.getvalue())
+
+    def save(self, path: str | Path, fps: float = 10.0) -> Path | None:
+        """Write the frames as a ``.gif`` or ``.mp4``, by the suffix of ``path``."""
+        check_video_path(path)
+        if Path(path).suffix.lower() == ".mp4":
+            return self.save_mp4(path, fps)
+        return self.save_gif(path, fps)
+
+
+VIDEO_SUFFIXES = (".gif", ".mp4")
+
+
+def check_video_path(path: str | Path) -> Path:
+    """``path`` if it names a ``.gif`` or ``.mp4``; raises otherwise (before any work is done)."""
+    p = Path(path)
+    if p.suffix.lower() not in VIDEO_SUFFIXES:
+        raise InvalidInputError("render", f"cannot write a video as {p.name!r}", "give a path ending in .gif or .mp4")
+    return p

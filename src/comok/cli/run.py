@@ -1,0 +1,52 @@
+"""``comok run``: one episode of the full loop in a simulated world with the arm (observe, plan the
+stages, sample chains, plan the arm's motion, execute, check), with a per-step timing line."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+from typing import Any
+
+
+def register(sub: Any) -> None:
+    p = sub.add_parser("run", help="run one episode end to end in a simulated world with the arm")
+    p.add_argument("--task", required=True, metavar="SENTENCE", help='e.g. "hang the mug on the rack"')
+    p.add_argument("--seed", type=int, default=0, help="scene seed (default 0)")
+    p.add_argument("--split", default="heldout", choices=("train", "heldout"), help="object instances")
+    p.add_argument("--source", default="policy", choices=("policy", "expert"),
+                   help="candidate chains from the policy (default) or the scene's ground truth")  # fmt: skip
+    p.add_argument("--model", metavar="DIR", help="model or run folder (default: the shipped model)")
+    p.add_argument("--candidates", type=int, default=32)
+    p.add_argument("--steps", type=int, default=12, help="sampler steps")
+    p.add_argument("--render", metavar="VIDEO", help="write the execution as a .gif or .mp4")
+    p.add_argument("--json", metavar="FILE", help="write the episode record as JSON")
+    p.set_defaults(run=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from comok.execution.episode import EpisodeConfig, run_episode
+    from comok.fileio import atomic_write_text
+    from comok.planning.task_planner import SentencePlanner
+    from comok.policy.checkpoint import load_default_policy, load_policy
+    from comok.worlds.recording import check_video_path
+    from comok.worlds.tasks.base import check_seed
+
+    check_seed(args.seed)
+    if args.render:
+        check_video_path(args.render)
+    cfg = EpisodeConfig(split=args.split, source=args.source, candidates=args.candidates, steps=args.steps)
+    policy = None
+    if args.source == "policy":
+        policy = load_policy(args.model) if args.model else load_default_policy()
+    planner = SentencePlanner(texts=policy.texts) if policy is not None else SentencePlanner()
+    spec, similarity = planner.match(args.task)
+    result = run_episode(spec.name, args.seed, cfg, policy, render=args.render, sentence=args.task)
+    status = "success" if result.success else f"FAILED ({result.outcome})"
+    print(f"{spec.name} (matched {similarity:.2f}), {args.split} scene {args.seed}: {status}: {result.reason}")
+    print(f"candidates {len(result.candidates)}, executed #{result.chosen}; " + result.timing_line())
+    if args.render:
+        print(f"video: {args.render}")
+    if args.json:
+        atomic_write_text(Path(args.json), json.dumps(result.to_dict(), indent=1))
+    return 0 if result.success else 1

@@ -1,0 +1,207 @@
+"""One episode of the full loop in a simulated world, with the arm:
+
+observe (ray-cast point cloud) -> task planner -> policy (candidate chains) -> end-effector targets,
+IK, collision-free paths and candidate selection -> execution by the position-controlled arm ->
+the task's success check.
+
+``source="expert"`` replaces the perception and policy steps by the scene's ground-truth label set
+(computed in a floating-gripper twin of the same seeded scene, shuffled by the seed): it measures
+the motion and execution layers alone.
+
+Outcomes (the failure taxonomy of the execution benchmark): ``success``; ``unreachable``,
+``in_collision``, ``no_path`` (no candidate could be planned; the most common reason among the
+tried candidates); ``task_failed`` (executed, but the success check failed).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from comok.action import ActionChain
+from comok.errors import InvalidInputError, MotionError
+from comok.planning.motion import MotionConfig
+
+SOURCES = ("policy", "expert")
+OUTCOMES = ("success", "unreachable", "in_collision", "no_path", "task_failed")
+TIMING_KEYS = ("perception", "sampling", "ik", "planning", "execution")
+
+
+@dataclass(frozen=True)
+class EpisodeConfig:
+    """Settings of :func:`run_episode`.
+
+    Attributes:
+        split: Which object instances the scene draws (``"heldout"`` or ``"train"``).
+        source: ``"policy"`` (the shipped or given model) or ``"expert"`` (ground-truth chains).
+        candidates: Chains sampled by the policy.
+        steps: Sampler steps.
+        max_tries: Candidates planned at most (ranked order).
+        enough: Stop planning once this many are feasible; the shortest joint path among them wins.
+        motion: Motion generation settings.
+    """
+
+    split: str = "heldout"
+    source: str = "policy"
+    candidates: int = 32
+    steps: int = 12
+    max_tries: int = 8
+    enough: int = 3
+    motion: MotionConfig = field(default_factory=MotionConfig)
+
+    def __post_init__(self) -> None:
+        if self.split not in ("train", "heldout"):
+            raise InvalidInputError("split", f"unknown split {self.split!r}", "choose train or heldout")
+        if self.source not in SOURCES:
+            raise InvalidInputError("source", f"unknown source {self.source!r}", f"choose one of {', '.join(SOURCES)}")
+        for name in ("candidates", "steps", "max_tries", "enough"):
+            value = getattr(self, name)
+            if not isinstance(value, int) or value < 1:
+                raise InvalidInputError(name, f"must be a positive integer, got {value!r}")
+
+
+@dataclass
+class EpisodeResult:
+    """What happened in one episode: outcome (see :data:`OUTCOMES`), the check's or the planner's
+    reason, wall-clock seconds per step of the loop (:data:`TIMING_KEYS`), the candidates and the
+    index of the executed one."""
+
+    task: str
+    seed: int
+    outcome: str
+    reason: str
+    timings: dict[str, float]
+    candidates: list[ActionChain] = field(default_factory=list)
+    chosen: int | None = None
+    sim_seconds: float = 0.0
+    figures: dict[str, float] = field(default_factory=dict)
+    failures: dict[str, int] = field(default_factory=dict)
+
+    @property
+    def success(self) -> bool:
+        return self.outcome == "success"
+
+    def timing_line(self) -> str:
+        parts = [f"{k} {self.timings.get(k, 0.0):.2f} s" for k in TIMING_KEYS]
+        return " | ".join(parts) + f"  (simulated {self.sim_seconds:.1f} s)"
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "task": self.task,
+            "seed": self.seed,
+            "outcome": self.outcome,
+            "success": self.success,
+            "reason": self.reason,
+            "timings": self.timings,
+            "candidates": len(self.candidates),
+            "chosen": self.chosen,
+            "sim_seconds": self.sim_seconds,
+            "figures": self.figures,
+            "failures": self.failures,
+        }
+
+
+def run_episode(
+    task: str,
+    seed: int,
+    config: EpisodeConfig | None = None,
+    policy: Any = None,
+    render: str | Path | None = None,
+    sentence: str | None = None,
+) -> EpisodeResult:
+    """Run one episode of ``task`` on scene ``seed`` (see the module docstring); ``policy`` is a
+    loaded policy (default: the shipped model), ``render`` a ``.gif`` or ``.mp4`` to write and
+    ``sentence`` the task sentence the planner reads (default: the scene's own)."""
+    from comok.execution.arm_executor import ArmExecutor
+    from comok.planning.arm import ArmScene
+    from comok.planning.chain_motion import select_plan
+    from comok.planning.ik import IKSolver
+    from comok.worlds.recording import Recorder
+    from comok.worlds.tasks import sample_scene, task_module
+
+    cfg = config or EpisodeConfig()
+    timings = dict.fromkeys(TIMING_KEYS, 0.0)
+    start = time.perf_counter()
+    scene = sample_scene(task, seed, cfg.split, arm=True)
+    robot = scene.world.robot
+    assert robot is not None and scene.gripper is not None
+    if cfg.source == "policy":
+        chains = _policy_candidates(scene, sentence or scene.task_text, cfg, policy, timings, start)
+    else:
+        chains = _expert_candidates(task, seed, cfg.split)
+        timings["sampling"] = time.perf_counter() - start
+    result = EpisodeResult(task, seed, "no_path", "", timings, chains)
+
+    t = time.perf_counter()
+    arm = ArmScene(scene.world, robot, scene.gripper)
+    ik = IKSolver(robot, arm.T_w_base)
+    selection = select_plan(arm, ik, chains, arm.current_joints(), cfg.motion, cfg.max_tries, cfg.enough)
+    timings["ik"] = ik.seconds
+    timings["planning"] = time.perf_counter() - t - ik.seconds
+    for _, err in selection.failures:
+        result.failures[err.kind] = result.failures.get(err.kind, 0) + 1
+    if selection.plan is None:
+        result.outcome = selection.dominant_failure or "no_path"
+        first = selection.failures[0][1] if selection.failures else None
+        result.reason = f"no feasible candidate among {selection.tried}" + (f"; first: {first}" if first else "")
+        return result
+    result.chosen = selection.index
+
+    t = time.perf_counter()
+    executor = ArmExecutor(arm, ik, cfg.motion, on_grip=scene.info.get("on_grip"))
+    recorder = Recorder(scene.world) if render is not None else None
+    try:
+        if recorder is not None:
+            recorder.__enter__()
+        executor.execute(selection.plan)
+        check = task_module(task).check_success(scene, executor)
+        result.outcome = "success" if check.success else "task_failed"
+        result.reason, result.figures = check.reason, dict(check.figures)
+    except MotionError as err:  # a move inside the success check (lift and shake) was not possible
+        result.outcome, result.reason = "task_failed", f"success check could not move the hand: {err}"
+    finally:
+        if recorder is not None:
+            recorder.__exit__(None, None, None)
+    timings["execution"] = time.perf_counter() - t
+    result.sim_seconds = executor.sim_seconds
+    if recorder is not None and render is not None:
+        recorder.save(render)
+    return result
+
+
+def _policy_candidates(
+    scene: Any, sentence: str, cfg: EpisodeConfig, policy: Any, timings: dict[str, float], start: float
+) -> list[ActionChain]:
+    import torch
+
+    from comok.planning.task_planner import SentencePlanner
+    from comok.policy.checkpoint import load_default_policy
+    from comok.policy.observation import batch_from_cloud
+    from comok.policy.predict import predict_batch
+    from comok.policy.sampler import SamplerConfig
+    from comok.worlds.world import default_cameras
+
+    policy = policy or load_default_policy()
+    cloud = scene.world.observe(default_cameras())
+    plan = SentencePlanner(texts=policy.texts).plan(sentence, objects=cloud.names)
+    batch, _ = batch_from_cloud(cloud, plan, policy.model.cfg.s_max, policy.model.cfg.k_max, seed=scene.seed)
+    t = time.perf_counter()
+    timings["perception"] = t - start
+    sampler = SamplerConfig(num_candidates=cfg.candidates, steps=cfg.steps)
+    manipulated = [s.manipulated for s in plan.stages]
+    generator = torch.Generator().manual_seed(scene.seed)
+    chains: list[ActionChain] = predict_batch(policy, batch, [manipulated], sampler, generator)[0]
+    timings["sampling"] = time.perf_counter() - t
+    return chains
+
+
+def _expert_candidates(task: str, seed: int, split: str) -> list[ActionChain]:
+    from comok.worlds.tasks import ground_truth, sample_scene
+
+    chains = ground_truth(sample_scene(task, seed, split))
+    order = np.random.default_rng([seed, 99]).permutation(len(chains))
+    return [chains[i] for i in order]

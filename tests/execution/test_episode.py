@@ -1,0 +1,84 @@
+"""Whole episodes with the arm: the expert's chains executed end to end, typed planning failures,
+the policy-driven loop, and ``comok run``."""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from comok.action import ActionChain, Stage
+from comok.cli.main import main
+from comok.execution.episode import OUTCOMES, TIMING_KEYS, EpisodeConfig, run_episode
+from comok.planning.arm import ArmScene
+from comok.planning.chain_motion import select_plan
+from comok.planning.ik import IKSolver
+from comok.worlds.tasks import ground_truth, sample_scene
+
+pytest.importorskip("mujoco")
+
+
+def test_expert_episode_with_the_arm_succeeds_within_a_minute() -> None:
+    start = time.perf_counter()
+    result = run_episode("mug_on_rack", 0, EpisodeConfig(source="expert"))
+    assert result.success, result.reason
+    assert time.perf_counter() - start < 60
+    assert result.chosen is not None and result.sim_seconds > 1.0
+    assert set(result.timings) == set(TIMING_KEYS) and result.timings["execution"] > 0
+
+
+def test_far_candidates_fail_as_unreachable_and_the_feasible_one_is_chosen() -> None:
+    twin = sample_scene("grasp", 3)
+    good = ground_truth(twin)[:4]
+    shift = np.eye(4)
+    shift[0, 3] = 1.5  # 1.5 m further out: beyond the arm's reach
+    far = [ActionChain(tuple(Stage.gripper(s.task, shift @ s.T_action_seq) for s in c.stages)) for c in good[:2]]
+    scene = sample_scene("grasp", 3, arm=True)
+    assert scene.world.robot is not None and scene.gripper is not None
+    arm = ArmScene(scene.world, scene.world.robot, scene.gripper)
+    ik = IKSolver(scene.world.robot, arm.T_w_base)
+    selection = select_plan(arm, ik, [*far, *good], arm.current_joints())
+    assert [i for i, _ in selection.failures][:2] == [0, 1]
+    assert all(err.kind == "unreachable" for _, err in selection.failures[:2])
+    assert selection.plan is not None and selection.index is not None and selection.index >= 2
+    only_far = select_plan(arm, ik, far, arm.current_joints())
+    assert only_far.plan is None and only_far.dominant_failure == "unreachable"
+
+
+def test_policy_episode_reports_an_outcome_and_timings() -> None:
+    result = run_episode("mug_on_rack", 1, EpisodeConfig(candidates=8, steps=4, max_tries=2))
+    assert result.outcome in OUTCOMES
+    assert len(result.candidates) == 8
+    assert result.timings["perception"] > 0 and result.timings["sampling"] > 0
+    record = result.to_dict()
+    assert json.loads(json.dumps(record))["outcome"] == result.outcome
+
+
+def test_comok_run_writes_record_and_video(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    video, record = tmp_path / "episode.gif", tmp_path / "episode.json"
+    rc = main(["run", "--task", "hang the cup on the hook", "--seed", "0", "--source", "expert",
+               "--render", str(video), "--json", str(record)])  # fmt: skip
+    out = capsys.readouterr().out
+    assert rc == 0, out
+    assert "mug_on_rack" in out and "perception" in out and "execution" in out
+    assert json.loads(record.read_text())["success"] is True
+    assert video.read_bytes()[:6] in (b"GIF89a", b"GIF87a")
+
+
+def test_comok_run_bad_arguments(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["run", "--task", "hang the mug on the rack", "--render", str(tmp_path / "x.avi")]) == 2
+    assert ".gif or .mp4" in capsys.readouterr().err
+    assert main(["run", "--task", "hang the mug on the rack", "--seed", "-1"]) == 2
+    assert "seed" in capsys.readouterr().err
+    assert main(["run", "--task", "compose a symphony for strings", "--source", "expert"]) == 2
+    assert "known tasks" in capsys.readouterr().err
+
+
+def test_episode_config_is_validated() -> None:
+    with pytest.raises(ValueError, match="source"):
+        EpisodeConfig(source="oracle")
+    with pytest.raises(ValueError, match="max_tries"):
+        EpisodeConfig(max_tries=0)
