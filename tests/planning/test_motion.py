@@ -100,7 +100,7 @@ def test_ik_refusing_every_solution_is_a_collision(ik: IKSolver) -> None:
 
 
 def test_bad_ik_config_is_refused() -> None:
-    with pytest.raises(ValueError, match="ik.max_iterations"):
+    with pytest.raises(ValueError, match=r"ik\.max_iterations"):
         IKConfig(max_iterations=0)
 
 
