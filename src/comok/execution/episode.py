@@ -8,7 +8,8 @@ the task's success check.
 (computed in a floating-gripper twin of the same seeded scene, shuffled by the seed): it measures
 the motion and execution layers alone.
 
-Outcomes (the failure taxonomy of the execution benchmark): ``success``; ``unreachable``,
+Outcomes (the failure taxonomy of the execution benchmark): ``success``; ``perception_failed``
+(the planner or the observation could not give the policy its input); ``unreachable``,
 ``in_collision``, ``no_path`` (no candidate could be planned; the most common reason among the
 tried candidates); ``task_failed`` (executed, but the success check failed).
 """
@@ -23,11 +24,11 @@ from typing import Any
 import numpy as np
 
 from comok.action import ActionChain
-from comok.errors import InvalidInputError, MotionError
+from comok.errors import ComokError, InvalidInputError, MotionError
 from comok.planning.motion import MotionConfig
 
 SOURCES = ("policy", "expert")
-OUTCOMES = ("success", "unreachable", "in_collision", "no_path", "task_failed")
+OUTCOMES = ("success", "perception_failed", "unreachable", "in_collision", "no_path", "task_failed")
 TIMING_KEYS = ("perception", "sampling", "ik", "planning", "execution")
 
 
@@ -49,7 +50,7 @@ class EpisodeConfig:
     source: str = "policy"
     candidates: int = 32
     steps: int = 12
-    max_tries: int = 8
+    max_tries: int = 16
     enough: int = 3
     motion: MotionConfig = field(default_factory=MotionConfig)
 
@@ -130,7 +131,10 @@ def run_episode(
     robot = scene.world.robot
     assert robot is not None and scene.gripper is not None
     if cfg.source == "policy":
-        chains = _policy_candidates(scene, sentence or scene.task_text, cfg, policy, timings, start)
+        try:
+            chains = _policy_candidates(scene, sentence or scene.task_text, cfg, policy, timings, start)
+        except ComokError as err:
+            return EpisodeResult(task, seed, "perception_failed", str(err), timings)
     else:
         chains = _expert_candidates(task, seed, cfg.split)
         timings["sampling"] = time.perf_counter() - start

@@ -24,11 +24,12 @@ from numpy.typing import NDArray
 
 from comok.errors import InCollisionError, InvalidInputError, UnreachableError
 from comok.geometry.checks import require_pose
-from comok.geometry.numpy_api import inverse, so3_log
+from comok.geometry.numpy_api import inverse
 from comok.worlds.robot import RobotSpec, default_robot_model
 
 Pose = NDArray[np.float64]
 Joints = NDArray[np.float64]
+STALL_ITERATIONS = 6  # iterations without a 10% drop in error before a start is given up
 
 
 @dataclass(frozen=True)
@@ -107,11 +108,18 @@ class IKSolver:
         self._conf.update(self._q)
         self._task.set_target(mink.SE3.from_matrix(T_base_tcp))
         self._posture.set_target(self._q)
+        best, since = np.inf, 0
         for _ in range(cfg.max_iterations):
             v = mink.solve_ik(self._conf, [self._task, self._posture], 1.0, "daqp", cfg.damping, limits=self._limits)
             self._conf.integrate_inplace(v, 1.0)
             pos, rot = self._error(T_base_tcp)
             if pos < cfg.position_tolerance and rot < cfg.rotation_tolerance:
+                break
+            # a start that stops improving (stuck at a joint limit or a singularity) is given up
+            # early: the restarts are cheaper than the iterations it would waste
+            err = pos + 0.1 * rot
+            best, since = (err, 0) if err < 0.9 * best else (best, since + 1)
+            if since >= STALL_ITERATIONS:
                 break
         q: Joints = self._conf.q[self._qadr].copy()
         return q, *self._error(T_base_tcp)
@@ -119,7 +127,10 @@ class IKSolver:
     def _error(self, T_base_tcp: Pose) -> tuple[float, float]:
         T = self._conf.get_transform_frame_to_world(self.robot.tcp_site, "site").as_matrix()
         pos = float(np.linalg.norm(T[:3, 3] - T_base_tcp[:3, 3]))
-        rot = float(np.linalg.norm(so3_log(T[:3, :3].T @ T_base_tcp[:3, :3])))
+        # rotation angle from the chordal distance, ||R1 - R2||_F = 2 sqrt(2) sin(angle / 2):
+        # well conditioned near zero (unlike arccos of the trace) and far cheaper than a log map
+        chord = float(np.linalg.norm(T[:3, :3] - T_base_tcp[:3, :3]))
+        rot = 2.0 * float(np.arcsin(min(chord / (2.0 * np.sqrt(2.0)), 1.0)))
         return pos, rot
 
     def _unwrap(self, q: Joints, toward: Joints) -> Joints:
