@@ -81,9 +81,20 @@ def test_validate_lists_every_problem_and_continues(tmp_path: Path, capsys: pyte
 
 
 def test_demo_writes_report(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    assert main(["demo", "--out", str(tmp_path), "--tasks", "mug_on_rack", "--no-video"]) == 0
-    report = (tmp_path / "report.md").read_text()
-    assert "| mug_on_rack | yes |" in report
-    assert main(["validate", str(tmp_path / "mug_on_rack_chain.json")]) == 0
-    assert (tmp_path / "mug_on_rack_cloud.png").exists()
+    expert = tmp_path / "expert"
+    assert main(["demo", "--out", str(expert), "--tasks", "mug_on_rack", "--no-video", "--source", "expert"]) == 0
+    report = (expert / "report.md").read_text()
+    assert "| mug_on_rack | yes |" in report and "execution" in report
+    assert main(["validate", str(expert / "mug_on_rack_chains.json")]) == 0
+    assert (expert / "mug_on_rack_cloud.png").exists()
     assert "1/1 tasks succeeded" in capsys.readouterr().out
+
+
+def test_demo_with_the_shipped_policy(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from comok.execution.episode import OUTCOMES
+
+    assert main(["demo", "--out", str(tmp_path), "--tasks", "grasp", "--no-video"]) == 0
+    row = next(line for line in (tmp_path / "report.md").read_text().splitlines() if line.startswith("| grasp |"))
+    assert row.split(" | ")[3] in OUTCOMES
+    assert main(["validate", str(tmp_path / "grasp_chains.json")]) == 0
+    assert "tasks succeeded" in capsys.readouterr().out

@@ -81,6 +81,7 @@ class EpisodeResult:
     sim_seconds: float = 0.0
     figures: dict[str, float] = field(default_factory=dict)
     failures: dict[str, int] = field(default_factory=dict)
+    cloud: Any = None  # the observed PointCloud (policy source)
 
     @property
     def success(self) -> bool:
@@ -132,13 +133,13 @@ def run_episode(
     assert robot is not None and scene.gripper is not None
     if cfg.source == "policy":
         try:
-            chains = _policy_candidates(scene, sentence or scene.task_text, cfg, policy, timings, start)
+            chains, cloud = _policy_candidates(scene, sentence or scene.task_text, cfg, policy, timings, start)
         except ComokError as err:
             return EpisodeResult(task, seed, "perception_failed", str(err), timings)
     else:
-        chains = _expert_candidates(task, seed, cfg.split)
+        chains, cloud = _expert_candidates(task, seed, cfg.split), None
         timings["sampling"] = time.perf_counter() - start
-    result = EpisodeResult(task, seed, "no_path", "", timings, chains)
+    result = EpisodeResult(task, seed, "no_path", "", timings, chains, cloud=cloud)
 
     t = time.perf_counter()
     arm = ArmScene(scene.world, robot, scene.gripper)
@@ -179,7 +180,7 @@ def run_episode(
 
 def _policy_candidates(
     scene: Any, sentence: str, cfg: EpisodeConfig, policy: Any, timings: dict[str, float], start: float
-) -> list[ActionChain]:
+) -> tuple[list[ActionChain], Any]:
     import torch
 
     from comok.planning.task_planner import SentencePlanner
@@ -200,7 +201,7 @@ def _policy_candidates(
     generator = torch.Generator().manual_seed(scene.seed)
     chains: list[ActionChain] = predict_batch(policy, batch, [manipulated], sampler, generator)[0]
     timings["sampling"] = time.perf_counter() - t
-    return chains
+    return chains, cloud
 
 
 def _expert_candidates(task: str, seed: int, split: str) -> list[ActionChain]:
