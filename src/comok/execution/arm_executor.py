@@ -66,10 +66,13 @@ class ArmExecutor:
         return T
 
     def move_base(self, T_w_base: Pose, speed_scale: float = 1.0) -> None:
-        """Straight move of the gripper base to ``T_w_base`` (raises a MotionError if the arm cannot)."""
-        self.arm.refresh()
+        """Straight move of the gripper base to ``T_w_base`` (raises a MotionError if the arm cannot
+        reach along it). Not collision-checked: success checks (lift and shake) use it, and whatever
+        the hand or what it holds meets is then the physics' business, as with the floating gripper."""
         T_w_tcp = T_w_base @ np.asarray(self.handles.T_base_tcp)
-        path = plan_cartesian(self.arm, self.ik, self.q_cmd, T_w_tcp, None, self.config, what="hand move")
+        path = plan_cartesian(
+            self.arm, self.ik, self.q_cmd, T_w_tcp, None, self.config, what="hand move", check_collisions=False
+        )
         self.follow(path, self.config.cartesian_velocity * speed_scale)
 
     def _step(self, n: int = 1) -> None:

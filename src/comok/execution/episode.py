@@ -147,8 +147,8 @@ def run_episode(
     selection = select_plan(arm, ik, chains, arm.current_joints(), cfg.motion, cfg.max_tries, cfg.enough)
     timings["ik"] = ik.seconds
     timings["planning"] = time.perf_counter() - t - ik.seconds
-    for _, err in selection.failures:
-        result.failures[err.kind] = result.failures.get(err.kind, 0) + 1
+    for _, failure in selection.failures:
+        result.failures[failure.kind] = result.failures.get(failure.kind, 0) + 1
     if selection.plan is None:
         result.outcome = selection.dominant_failure or "no_path"
         first = selection.failures[0][1] if selection.failures else None

@@ -177,9 +177,11 @@ def plan_cartesian(
     attached: Attachment | None = None,
     config: MotionConfig | None = None,
     what: str = "straight move",
+    check_collisions: bool = True,
 ) -> Joints:
     """Joint path ``(M, dof)`` that moves the TCP in straight segments from where it is at
-    ``q_start`` through each of ``poses`` (``T_w_tcp``); the hand may touch (``hand_free``), the arm may not.
+    ``q_start`` through each of ``poses`` (``T_w_tcp``); the hand may touch (``hand_free``), the arm
+    may not (unless ``check_collisions`` is off: moves of a test protocol, where contact is physics).
 
     Raises:
         UnreachableError: A pose on the way has no IK solution near the previous one.
@@ -194,7 +196,7 @@ def plan_cartesian(
             q_next = ik.solve(T, q, what=f"{what} pose {k}", restarts=0)
             if float(np.max(np.abs(q_next - q))) > cfg.max_joint_step:
                 raise UnreachableError(f"{what} pose {k}", "the arm would have to flip its configuration")
-            hits = scene.collisions(q_next, attached, hand_free=True)
+            hits = scene.collisions(q_next, attached, hand_free=True) if check_collisions else []
             if hits:
                 raise InCollisionError(f"{what} pose {k}", f"{hits[:3]}")
             out.append(q_next)

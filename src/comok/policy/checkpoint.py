@@ -63,12 +63,14 @@ def state_dict_bytes(module: torch.nn.Module) -> bytes:
 
 def save_model_folder(
     folder: Path,
-    ema_model: ComokPolicy,
+    ema_model: torch.nn.Module,
     texts: TextCache,
     config: dict[str, Any],
     extra: dict[str, bytes] | None = None,
+    fmt: str = FORMAT,
 ) -> None:
-    """Write a model folder atomically: files into ``folder.tmp``, then rename over ``folder``."""
+    """Write a model folder atomically: files into ``folder.tmp``, then rename over ``folder``.
+    ``fmt`` is the folder's format tag (``comok.policy/1``, ``comok.grounding/1``)."""
     tmp = folder.with_name(folder.name + ".tmp")
     if tmp.exists():
         shutil.rmtree(tmp)
@@ -77,7 +79,7 @@ def save_model_folder(
     texts.save(tmp / TEXTS)
     for name, data in (extra or {}).items():
         atomic_write_bytes(tmp / name, data)
-    atomic_write_text(tmp / CONFIG, json.dumps({"format": FORMAT, **config}, indent=2, sort_keys=True) + "\n")
+    atomic_write_text(tmp / CONFIG, json.dumps({"format": fmt, **config}, indent=2, sort_keys=True) + "\n")
     old = folder.with_name(folder.name + ".old")
     if folder.exists():
         os.replace(folder, old)
@@ -86,7 +88,7 @@ def save_model_folder(
         shutil.rmtree(old)
 
 
-def read_config(folder: Path) -> dict[str, Any]:
+def read_config(folder: Path, fmt: str = FORMAT) -> dict[str, Any]:
     path = folder / CONFIG
     if not path.is_file():
         raise CheckpointError(f"{path}: missing; a model folder holds {CONFIG}, {WEIGHTS} and {TEXTS}")
@@ -94,9 +96,9 @@ def read_config(folder: Path) -> dict[str, Any]:
         data = json.loads(path.read_text("utf-8"))
     except (UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise CheckpointError(f"{path}: not valid JSON ({exc})") from exc
-    if not isinstance(data, dict) or data.get("format") != FORMAT:
+    if not isinstance(data, dict) or data.get("format") != fmt:
         found = data.get("format") if isinstance(data, dict) else None
-        raise CheckpointError(f"{path}: format {found!r}, expected {FORMAT!r}")
+        raise CheckpointError(f"{path}: format {found!r}, expected {fmt!r}")
     return data
 
 

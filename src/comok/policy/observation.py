@@ -65,9 +65,20 @@ def region(cloud: PointCloud, name: str | None, where: str) -> NDArray[np.bool_]
 
 
 def batch_from_cloud(
-    cloud: PointCloud, plan: Plan, s_max: int, k_max: int, num_points: int = DEFAULT_POINTS, seed: int = 0
+    cloud: PointCloud,
+    plan: Plan,
+    s_max: int,
+    k_max: int,
+    num_points: int = DEFAULT_POINTS,
+    seed: int = 0,
+    grounder: Any = None,
+    hypothesis: int = 0,
 ) -> tuple[dict[str, Any], PointCloud]:
-    """A one-scene batch in the loader's format (``docs/data.md``) and the resampled cloud."""
+    """A one-scene batch in the loader's format (``docs/data.md``) and the resampled cloud.
+
+    A stage region whose object has no label in the cloud comes from ``grounder`` (a
+    :class:`~comok.policy.grounding_train.Grounder`) when one is given: its ``hypothesis``-th
+    instance (largest first; see :func:`region_hypotheses`)."""
     if len(cloud) == 0:
         raise InvalidInputError("points", "the cloud is empty", "check the depth sensor and the workspace crop")
     keep = np.array([not n.startswith(GRIPPER) for n in cloud.names], bool)
@@ -87,9 +98,11 @@ def batch_from_cloud(
     man, env = np.zeros((S, P), bool), np.zeros((S, P), bool)
     stage_mask, frame_mask = np.arange(S) < len(plan.stages), np.zeros((S, K), bool)
     is_gripper, deformable, texts = np.zeros(S, bool), np.zeros(S, bool), [""] * S
+    learned = _learned_regions(cloud, plan, (points - centre) / scale, scale, grounder, hypothesis)
     for s, stage in enumerate(plan.stages):
-        man[s] = region(cloud, stage.manipulated, f"stage {s + 1} o_manipulated")
-        env[s] = region(cloud, stage.env, f"stage {s + 1} o_env")
+        for masks, name, role in ((man, stage.manipulated, 0), (env, stage.env, 1)):
+            where = f"stage {s + 1} o_{'manipulated' if role == 0 else 'env'}"
+            masks[s] = learned[(s, role)] if (s, role) in learned else region(cloud, name, where)
         frame_mask[s, : stage.frames] = True
         is_gripper[s], deformable[s], texts[s] = stage.manipulated == GRIPPER, stage.deformable, stage.text
     batch = {
@@ -108,3 +121,48 @@ def batch_from_cloud(
         keys.STAGE_TEXTS: [texts],
     }
     return batch, cloud
+
+
+def _queries(cloud: PointCloud, plan: Plan) -> list[tuple[int, int, str]]:
+    """``(stage, role, text)`` of every region whose object has no label in ``cloud``."""
+    out = []
+    for s, stage in enumerate(plan.stages):
+        for role, name in ((0, stage.manipulated), (1, stage.env)):
+            if name is not None and name != GRIPPER and name not in cloud.names:
+                out.append((s, role, stage.text))
+    return out
+
+
+def _learned_regions(
+    cloud: PointCloud, plan: Plan, points_norm: NDArray[np.float64], scale: float, grounder: Any, hypothesis: int
+) -> dict[tuple[int, int], NDArray[np.bool_]]:
+    queries = _queries(cloud, plan)
+    if grounder is None or not queries:
+        return {}
+    found = grounder.instances(points_norm, scale, [(text, role) for _, role, text in queries])
+    out = {}
+    for (s, role, _), instances in zip(queries, found, strict=True):
+        if not instances:
+            raise InvalidInputError(
+                f"stage {s + 1} o_{'manipulated' if role == 0 else 'env'}",
+                f"the grounding model finds no {plan.stages[s].manipulated if role == 0 else plan.stages[s].env!r} "
+                "in the cloud",
+                "check that the object is in view, or label its points",
+            )
+        out[(s, role)] = instances[min(hypothesis, len(instances) - 1)]
+    return out
+
+
+def region_hypotheses(cloud: PointCloud, plan: Plan, grounder: Any, num_points: int = DEFAULT_POINTS,
+                      seed: int = 0, limit: int = 3) -> int:  # fmt: skip
+    """How many region hypotheses the cloud admits: the most instances the grounding model finds
+    for any unlabelled region (two mugs: 2), at most ``limit``; 1 when every region is labelled."""
+    if grounder is None or not _queries(cloud, plan):
+        return 1
+    batch, resampled = batch_from_cloud(cloud, plan, len(plan.stages), max(s.frames for s in plan.stages),
+                                        num_points, seed, grounder)  # fmt: skip
+    points = batch[keys.POINTS][0].numpy().astype(np.float64)
+    scale = float(batch[keys.SCALE][0])
+    queries = _queries(resampled, plan)
+    found = grounder.instances(points, scale, [(text, role) for _, role, text in queries])
+    return max(1, min(limit, max(len(f) for f in found)))
