@@ -16,6 +16,7 @@ def register(sub: Any) -> None:
     p.add_argument("--out", required=True, metavar="JSON", help="chain file to write (comok.chains/1)")
     p.add_argument("--model", metavar="DIR", help="model or run folder (default: the shipped model)")
     p.add_argument("--held", metavar="OBJECT", help="object already in the gripper (its grasp stage is skipped)")
+    p.add_argument("--grounding", metavar="DIR", help="region-grounding model (default: the shipped one)")
     p.add_argument("--candidates", type=int, default=32)
     p.add_argument("--steps", type=int, default=12, help="sampler steps")
     p.add_argument("--seed", type=int, default=0)
@@ -23,13 +24,11 @@ def register(sub: Any) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    import torch
-
     from comok.action import CandidateSet, save_chains
     from comok.planning.task_planner import SentencePlanner
     from comok.policy.checkpoint import load_default_policy, load_policy
-    from comok.policy.observation import batch_from_cloud
-    from comok.policy.predict import predict_batch
+    from comok.policy.grounding_train import default_grounder
+    from comok.policy.predict import predict_cloud
     from comok.policy.sampler import SamplerConfig
     from comok.sensors import load_point_cloud
 
@@ -37,12 +36,10 @@ def run(args: argparse.Namespace) -> int:
     cloud = load_point_cloud(args.cloud)
     policy = load_policy(args.model) if args.model else load_default_policy()
     plan = SentencePlanner(texts=policy.texts).plan(args.task, objects=cloud.names, held=args.held)
-    cfg = policy.model.cfg
-    batch, _ = batch_from_cloud(cloud, plan, cfg.s_max, cfg.k_max, seed=args.seed)
+    grounder = default_grounder(args.grounding)
     t_plan = time.perf_counter()
     sampler = SamplerConfig(num_candidates=args.candidates, steps=args.steps)
-    manipulated = [s.manipulated for s in plan.stages]
-    chains = predict_batch(policy, batch, [manipulated], sampler, torch.Generator().manual_seed(args.seed))[0]
+    chains = predict_cloud(policy, cloud, plan, sampler, args.seed, grounder)
     t_policy = time.perf_counter()
     path = save_chains(Path(args.out), CandidateSet(tuple(chains), task=args.task))
     print(

@@ -28,6 +28,7 @@ from comok.errors import ComokError, InvalidInputError, MotionError
 from comok.planning.motion import MotionConfig
 
 SOURCES = ("policy", "expert")
+REGION_SOURCES = ("labels", "grounding")
 OUTCOMES = ("success", "perception_failed", "unreachable", "in_collision", "no_path", "task_failed")
 TIMING_KEYS = ("perception", "sampling", "ik", "planning", "execution")
 
@@ -43,6 +44,9 @@ class EpisodeConfig:
         steps: Sampler steps.
         max_tries: Candidates planned at most (ranked order).
         enough: Stop planning once this many are feasible; the shortest joint path among them wins.
+        regions: Where the stage regions come from: ``"labels"`` (the simulator's instance labels)
+            or ``"grounding"`` (the learned grounding model on a cloud stripped of object labels,
+            as a real sensor gives it; the robot's own points are still removed first).
         motion: Motion generation settings.
     """
 
@@ -52,6 +56,7 @@ class EpisodeConfig:
     steps: int = 12
     max_tries: int = 16
     enough: int = 3
+    regions: str = "labels"
     motion: MotionConfig = field(default_factory=MotionConfig)
 
     def __post_init__(self) -> None:
@@ -59,6 +64,10 @@ class EpisodeConfig:
             raise InvalidInputError("split", f"unknown split {self.split!r}", "choose train or heldout")
         if self.source not in SOURCES:
             raise InvalidInputError("source", f"unknown source {self.source!r}", f"choose one of {', '.join(SOURCES)}")
+        if self.regions not in REGION_SOURCES:
+            raise InvalidInputError(
+                "regions", f"unknown {self.regions!r}", f"choose one of {', '.join(REGION_SOURCES)}"
+            )
         for name in ("candidates", "steps", "max_tries", "enough"):
             value = getattr(self, name)
             if not isinstance(value, int) or value < 1:
@@ -181,25 +190,26 @@ def run_episode(
 def _policy_candidates(
     scene: Any, sentence: str, cfg: EpisodeConfig, policy: Any, timings: dict[str, float], start: float
 ) -> tuple[list[ActionChain], Any]:
-    import torch
-
     from comok.planning.task_planner import SentencePlanner
     from comok.policy.checkpoint import load_default_policy
-    from comok.policy.observation import batch_from_cloud
-    from comok.policy.predict import predict_batch
+    from comok.policy.grounding_train import default_grounder
+    from comok.policy.predict import predict_cloud
     from comok.policy.sampler import SamplerConfig
     from comok.worlds.world import default_cameras
 
     policy = policy or load_default_policy()
     cloud = scene.world.observe(default_cameras())
+    grounder = None
+    if cfg.regions == "grounding":
+        grounder = default_grounder()
+        if grounder is None:
+            raise InvalidInputError("regions", "no grounding model is installed", "use regions='labels'")
+        cloud = unlabelled(cloud)
     plan = SentencePlanner(texts=policy.texts).plan(sentence, objects=cloud.names)
-    batch, _ = batch_from_cloud(cloud, plan, policy.model.cfg.s_max, policy.model.cfg.k_max, seed=scene.seed)
     t = time.perf_counter()
     timings["perception"] = t - start
     sampler = SamplerConfig(num_candidates=cfg.candidates, steps=cfg.steps)
-    manipulated = [s.manipulated for s in plan.stages]
-    generator = torch.Generator().manual_seed(scene.seed)
-    chains: list[ActionChain] = predict_batch(policy, batch, [manipulated], sampler, generator)[0]
+    chains = predict_cloud(policy, cloud, plan, sampler, scene.seed, grounder)
     timings["sampling"] = time.perf_counter() - t
     return chains, cloud
 
@@ -210,3 +220,14 @@ def _expert_candidates(task: str, seed: int, split: str) -> list[ActionChain]:
     chains = ground_truth(sample_scene(task, seed, split))
     order = np.random.default_rng([seed, 99]).permutation(len(chains))
     return [chains[i] for i in order]
+
+
+def unlabelled(cloud: Any) -> Any:
+    """The cloud as a plain depth sensor gives it: the robot's own points (``gripper*`` and the
+    arm) removed, then no instance labels at all."""
+    from comok.sensors import UNLABELLED, PointCloud
+
+    robot = [i for i, n in enumerate(cloud.names) if n.startswith("gripper") or n == "base"]
+    keep = ~np.isin(cloud.instance, robot)
+    kept = cloud.select(keep)
+    return PointCloud(kept.points, np.full(len(kept), UNLABELLED, np.int32), (), kept.rgb)

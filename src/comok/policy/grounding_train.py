@@ -64,8 +64,10 @@ def train_grounding(
     resume: bool = False,
     progress: bool = True,
     texts: TextCache | None = None,
+    max_steps: int | None = None,
 ) -> Path:
-    """Train (or, with ``resume``, continue) a grounding model in ``out``; returns ``out``."""
+    """Train (or, with ``resume``, continue) a grounding model in ``out``; returns ``out``.
+    ``max_steps`` stops after that many steps of this call (checkpointed; the schedule is unchanged)."""
     run = Path(out)
     state_dir = run / "checkpoint"
     net_cfg, tc = net_cfg or GroundingConfig(), train_cfg or DEFAULT_TRAIN
@@ -116,11 +118,14 @@ def train_grounding(
                 fh.write(json.dumps({"step": step, "loss": running / count, "lr": sched.get_last_lr()[0]}) + "\n")
             bar.set_postfix(loss=f"{running / count:.3f}")
             running, count = 0.0, 0
-        if step % tc.checkpoint_every == 0 or step == tc.steps:
+        stop = max_steps is not None and step - start >= max_steps
+        if step % tc.checkpoint_every == 0 or step == tc.steps or stop:
             state = {"optimizer": opt.state_dict(), "scheduler": sched.state_dict(), "step": step,
                      "rng": torch.get_rng_state()}  # fmt: skip
             ckpt.save_model_folder(state_dir, net, texts, {**config, "step": step},
                                    {ckpt.STATE: ckpt.state_bytes(state)}, fmt=FORMAT)  # fmt: skip
+        if stop:
+            break
     net.eval()
     ckpt.save_model_folder(run / "model", net, texts, {**config, "step": step}, fmt=FORMAT)
     return run
@@ -226,3 +231,10 @@ class Grounder:
         prob = self.model.net(pts, text, role).sigmoid()[0].numpy()
         metres = pts[0].numpy() * scale
         return [split_instances(metres, p > self.threshold, self.link, self.min_points) for p in prob]
+
+
+def default_grounder(folder: str | os.PathLike[str] | None = None) -> Grounder | None:
+    """A :class:`Grounder` on ``folder``, else on the shipped grounding model; None when neither exists."""
+    if folder is None and not (DEFAULT_GROUNDING / ckpt.CONFIG).is_file():
+        return None
+    return Grounder(load_grounding(folder))

@@ -95,3 +95,30 @@ def predict_batch(
             )
         )
     return out
+
+
+def predict_cloud(
+    policy: LoadedPolicy,
+    cloud: Any,
+    plan: Any,
+    sampler: SamplerConfig | None = None,
+    seed: int = 0,
+    grounder: Any = None,
+) -> list[ActionChain]:
+    """Candidate chains for a user's cloud (:class:`~comok.sensors.PointCloud`, world frame) and a
+    :class:`~comok.planning.task_planner.Plan`, best first.
+
+    Regions come from the cloud's labels, or from ``grounder`` for objects the cloud does not
+    label. When the grounding finds several instances (two mugs), each region hypothesis gets its
+    own candidates (the sampler's count each) and all are ranked together.
+    """
+    from comok.policy.observation import batch_from_cloud, region_hypotheses
+
+    cfg = policy.model.cfg
+    manipulated = [s.manipulated for s in plan.stages]
+    chains: list[ActionChain] = []
+    for k in range(region_hypotheses(cloud, plan, grounder, seed=seed)):
+        batch, _ = batch_from_cloud(cloud, plan, cfg.s_max, cfg.k_max, seed=seed, grounder=grounder, hypothesis=k)
+        generator = torch.Generator().manual_seed(seed + 1000 * k)
+        chains += predict_batch(policy, batch, [manipulated], sampler, generator)[0]
+    return sorted(chains, key=lambda c: -(c.score if c.score is not None else -np.inf))
