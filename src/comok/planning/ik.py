@@ -177,16 +177,8 @@ class IKSolver:
         finally:
             self.seconds += time.perf_counter() - start
 
-    def _solutions(
-        self,
-        T_w_tcp: Pose,
-        q_seed: Joints,
-        accept: Callable[[Joints], bool] | None,
-        what: str,
-        restarts: int | None,
-        limit: int,
-        distinct: float,
-    ) -> list[Joints]:
+    def _solutions(self, T_w_tcp: Pose, q_seed: Joints, accept: Callable[[Joints], bool] | None, what: str,
+                   restarts: int | None, limit: int, distinct: float) -> list[Joints]:  # fmt: skip
         T_base_tcp = self.T_base_w @ require_pose(T_w_tcp, what)
         cfg = self.config
         q_seed = np.asarray(q_seed, np.float64)
