@@ -76,3 +76,58 @@ def test_bad_inputs_give_clear_errors(tmp_path: Path, capsys: pytest.CaptureFixt
         err = capsys.readouterr().err
         assert "comok predict: error" in err and message in err, err
     assert not (tmp_path / "o.json").exists()
+
+
+def _unlabelled_sim_cloud(seed: int = 2, second_mug: bool = False) -> tuple[PointCloud, np.ndarray]:
+    """A held-out mug-on-rack scene's cloud without labels, and the true mug mask."""
+    from comok.execution.episode import unlabelled
+    from comok.worlds.tasks import sample_scene
+    from comok.worlds.world import default_cameras
+
+    cloud = sample_scene("mug_on_rack", seed, arm=True).world.observe(default_cameras())
+    mug = cloud.instance == cloud.names.index("mug")
+    if second_mug:  # the same mug again, 20 cm further along x (clear of the rack)
+        extra = cloud.select(mug)
+        cloud = cloud.concat(PointCloud(extra.points + np.float32([0.2, 0.0, 0.0]), extra.instance, extra.names))
+        mug = np.concatenate([mug, np.ones(len(extra), bool)])
+    return unlabelled(cloud), mug
+
+
+def test_grounding_finds_the_regions_of_an_unlabelled_cloud(tmp_path: Path) -> None:
+    from comok.policy.grounding_train import default_grounder
+
+    grounder = default_grounder()
+    assert grounder is not None
+    cloud, mug = _unlabelled_sim_cloud()
+    policy = load_default_policy()
+    plan = SentencePlanner(texts=policy.texts).plan("hang the mug on the rack")
+    with pytest.raises(Exception, match="no points labelled 'mug'"):
+        batch_from_cloud(cloud, plan, 3, 3)
+    batch, resampled = batch_from_cloud(cloud, plan, 3, 3, seed=0, grounder=grounder)
+    # the grounded o_env of the grasp stage is the mug: compare with the true mug points after resampling
+    from scipy.spatial import cKDTree
+
+    near_mug = mug[cKDTree(cloud.points).query(resampled.points)[1]]  # resampled points are cloud points
+    found = batch["env_mask"][0, 0].numpy()
+    assert (found & near_mug).sum() / max((found | near_mug).sum(), 1) > 0.6
+    out = tmp_path / "chains.json"
+    args = ["predict", "--cloud", str(cloud.save_npz(tmp_path / "c.npz")), "--task", "hang the mug on the rack"]
+    assert main([*args, "--out", str(out), "--candidates", "4", "--steps", "4"]) == 0
+    assert len(load_chains(out)) == 4
+
+
+def test_two_mugs_give_two_region_hypotheses() -> None:
+    from comok.policy.grounding_train import default_grounder
+    from comok.policy.observation import region_hypotheses
+    from comok.policy.predict import predict_cloud
+    from comok.policy.sampler import SamplerConfig
+
+    grounder = default_grounder()
+    cloud, _ = _unlabelled_sim_cloud(second_mug=True)
+    policy = load_default_policy()
+    plan = SentencePlanner(texts=policy.texts).plan("hang the mug on the rack")
+    assert region_hypotheses(cloud, plan, grounder) == 2
+    chains = predict_cloud(policy, cloud, plan, SamplerConfig(num_candidates=3, steps=3), 0, grounder)
+    assert len(chains) == 6
+    grasp_x = sorted(float(c.stages[0].T_action_seq[-1, 0, 3]) for c in chains)
+    assert grasp_x[-1] - grasp_x[0] > 0.1  # candidates on both mugs
