@@ -82,3 +82,18 @@ def test_episode_config_is_validated() -> None:
         EpisodeConfig(source="oracle")
     with pytest.raises(ValueError, match="max_tries"):
         EpisodeConfig(max_tries=0)
+
+
+def test_policy_episode_on_grounded_regions() -> None:
+    from comok.execution.episode import unlabelled
+
+    result = run_episode("mug_on_rack", 2, EpisodeConfig(candidates=4, steps=3, max_tries=1, regions="grounding"))
+    assert result.outcome in OUTCOMES and result.outcome != "perception_failed", result.reason
+    assert result.cloud is not None and result.cloud.names == () and len(result.candidates) >= 4
+    scene = sample_scene("mug_on_rack", 2, arm=True)
+    from comok.worlds.world import default_cameras
+
+    plain = unlabelled(scene.world.observe(default_cameras()))
+    assert plain.names == () and (plain.instance == -1).all()
+    with pytest.raises(ValueError, match="regions"):
+        EpisodeConfig(regions="oracle")
