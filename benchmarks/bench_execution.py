@@ -121,7 +121,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--source", choices=("policy", "expert"), default="policy")
     ap.add_argument("--model", help="model or run folder (default: the shipped model)")
     ap.add_argument("--candidates", type=int, default=32)
-    ap.add_argument("--steps", type=int, default=12)
+    ap.add_argument("--steps", type=int, default=8)
     ap.add_argument("--fresh", action="store_true", help="ignore the episodes already recorded")
     ap.add_argument("--out", type=Path, default=RESULTS)
     args = ap.parse_args(argv)

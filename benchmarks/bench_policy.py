@@ -1,13 +1,13 @@
 """Policy speed and memory: training throughput, sampling latency, peak memory, in one run.
 
-Run: ``.venv/bin/python benchmarks/bench_policy.py [--model DIR] [--threads 2] [--steps 12]``.
+Run: ``.venv/bin/python benchmarks/bench_policy.py [--model DIR] [--threads 2] [--steps 8 12]``.
 
 - training throughput [samples/s]: optimizer steps (forward, backward, AdamW) of the model on a
   batch shaped like real data (``--batch`` scenes of 4096 points, a mug-on-rack layout, 4 noise
   draws each); the token grouping, done by the data workers, is timed separately per sample;
 - sampling latency [ms]: encode the scene once, then 32 candidates of a 2-stage chain (gripper
-  stage with 2 frames, object stage with 3) through ``--steps`` reverse steps (default 12, the
-  sampler's default, and 8) plus the ranking passes; median and 90th percentile over ``--repeats``;
+  stage with 2 frames, object stage with 3) through ``--steps`` reverse steps (default: the
+  sampler's default, 8, and 12) plus the ranking passes; median and 90th percentile over ``--repeats``;
 - peak memory: the process's peak resident set size [MiB] (``ru_maxrss``).
 
 Weights: ``--model`` (default: the shipped model when present, else a fresh network of the
@@ -72,7 +72,8 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--batch", type=int, default=16)
     parser.add_argument("--train-steps", type=int, default=10)
-    parser.add_argument("--steps", type=int, nargs="+", default=[SamplerConfig().steps, 8], help="sampler steps (each)")
+    default_steps = [SamplerConfig().steps, 12]
+    parser.add_argument("--steps", type=int, nargs="+", default=default_steps, help="sampler steps (each)")
     parser.add_argument("--candidates", type=int, default=32)
     parser.add_argument("--repeats", type=int, default=20)
     args = parser.parse_args()

@@ -18,7 +18,7 @@ def register(sub: Any) -> None:
     p.add_argument("--held", metavar="OBJECT", help="object already in the gripper (its grasp stage is skipped)")
     p.add_argument("--grounding", metavar="DIR", help="region-grounding model (default: the shipped one)")
     p.add_argument("--candidates", type=int, default=32)
-    p.add_argument("--steps", type=int, default=12, help="sampler steps")
+    p.add_argument("--steps", type=int, default=8, help="sampler steps (default 8)")
     p.add_argument("--seed", type=int, default=0)
     p.set_defaults(run=run)
 

@@ -18,7 +18,7 @@ def register(sub: Any) -> None:
                    help="candidate chains from the policy (default) or the scene's ground truth")  # fmt: skip
     p.add_argument("--model", metavar="DIR", help="model or run folder (default: the shipped model)")
     p.add_argument("--candidates", type=int, default=32)
-    p.add_argument("--steps", type=int, default=12, help="sampler steps")
+    p.add_argument("--steps", type=int, default=8, help="sampler steps (default 8)")
     p.add_argument("--render", metavar="VIDEO", help="write the execution as a .gif or .mp4")
     p.add_argument("--json", metavar="FILE", help="write the episode record as JSON")
     p.set_defaults(run=run)

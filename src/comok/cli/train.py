@@ -34,7 +34,7 @@ def register(sub: Any) -> None:
     a.add_argument("--scenes", type=int, default=20, help="scenes per task (default 20)")
     a.add_argument("--candidates", type=int, default=32, help="candidates per scene (default 32)")
     a.add_argument("--check", type=int, default=8, help="candidates executed per scene, dense tasks (default 8)")
-    a.add_argument("--steps", type=int, default=12, help="sampler steps (default 12)")
+    a.add_argument("--steps", type=int, default=8, help="sampler steps (default 8)")
     a.add_argument("--seed", type=int, default=0)
     a.add_argument("--no-execute", action="store_true", help="do not execute top candidates of sparse tasks")
     a.add_argument("--out", metavar="DIR", help="report folder (default RUN/eval-<split>)")

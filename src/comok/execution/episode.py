@@ -53,7 +53,7 @@ class EpisodeConfig:
     split: str = "heldout"
     source: str = "policy"
     candidates: int = 32
-    steps: int = 12
+    steps: int = 8
     max_tries: int = 16
     enough: int = 3
     regions: str = "labels"

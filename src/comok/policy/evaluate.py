@@ -58,7 +58,7 @@ class EvalConfig:
     scenes: int = 20
     candidates: int = 32
     check: int = 8
-    steps: int = 12
+    steps: int = 8
     seed: int = 0
     execute_sparse: bool = True
 

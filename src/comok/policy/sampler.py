@@ -28,7 +28,7 @@ class SamplerConfig:
     deterministic, up to 1 fresh noise per step; rank_levels: noise levels of the ranking score."""
 
     num_candidates: int = 32
-    steps: int = 12
+    steps: int = 8
     eta: float = 0.0
     rank_levels: tuple[float, ...] = (0.01, 0.03)
 
