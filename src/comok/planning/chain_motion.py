@@ -63,11 +63,6 @@ class ChainPlan:
         """Joint-space path length [rad] of all moves: the selection criterion."""
         return sum(s.length for s in self.segments)
 
-    @property
-    def q_end(self) -> Joints:
-        paths = [s.path for s in self.segments if s.path is not None]
-        return paths[-1][-1] if paths else self.q_start
-
 
 def plan_chain(
     scene: ArmScene, ik: IKSolver, chain: ActionChain, q_start: Joints, config: MotionConfig | None = None
