@@ -16,7 +16,9 @@ tried candidates); ``task_failed`` (executed, but the success check failed).
 
 from __future__ import annotations
 
+import contextlib
 import time
+from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -24,12 +26,12 @@ from typing import Any
 import numpy as np
 
 from comok.action import ActionChain
-from comok.errors import ComokError, InvalidInputError, MotionError
+from comok.errors import MOTION_FAILURES, ComokError, InvalidInputError, MotionError
 from comok.planning.motion import MotionConfig
 
 SOURCES = ("policy", "expert")
 REGION_SOURCES = ("labels", "grounding")
-OUTCOMES = ("success", "perception_failed", "unreachable", "in_collision", "no_path", "task_failed")
+OUTCOMES = ("success", "perception_failed", *MOTION_FAILURES, "task_failed")
 TIMING_KEYS = ("perception", "sampling", "ik", "planning", "execution")
 
 
@@ -156,8 +158,7 @@ def run_episode(
     selection = select_plan(arm, ik, chains, arm.current_joints(), cfg.motion, cfg.max_tries, cfg.enough)
     timings["ik"] = ik.seconds
     timings["planning"] = time.perf_counter() - t - ik.seconds
-    for _, failure in selection.failures:
-        result.failures[failure.kind] = result.failures.get(failure.kind, 0) + 1
+    result.failures = dict(Counter(failure.kind for _, failure in selection.failures))
     if selection.plan is None:
         result.outcome = selection.dominant_failure or "no_path"
         first = selection.failures[0][1] if selection.failures else None
@@ -168,18 +169,14 @@ def run_episode(
     t = time.perf_counter()
     executor = ArmExecutor(arm, ik, cfg.motion, on_grip=scene.info.get("on_grip"))
     recorder = Recorder(scene.world) if render is not None else None
-    try:
-        if recorder is not None:
-            recorder.__enter__()
-        executor.execute(selection.plan)
-        check = task_module(task).check_success(scene, executor)
-        result.outcome = "success" if check.success else "task_failed"
-        result.reason, result.figures = check.reason, dict(check.figures)
-    except MotionError as err:  # a move inside the success check (lift and shake) was not possible
-        result.outcome, result.reason = "task_failed", f"success check could not move the hand: {err}"
-    finally:
-        if recorder is not None:
-            recorder.__exit__(None, None, None)
+    with recorder if recorder is not None else contextlib.nullcontext():
+        try:
+            executor.execute(selection.plan)
+            check = task_module(task).check_success(scene, executor)
+            result.outcome = "success" if check.success else "task_failed"
+            result.reason, result.figures = check.reason, dict(check.figures)
+        except MotionError as err:  # a move inside the success check (lift and shake) was not possible
+            result.outcome, result.reason = "task_failed", f"success check could not move the hand: {err}"
     timings["execution"] = time.perf_counter() - t
     result.sim_seconds = executor.sim_seconds
     if recorder is not None and render is not None:

@@ -12,15 +12,12 @@ the arm links are checked, not the gripper or what it holds.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
-from comok.errors import InvalidInputError
-from comok.geometry.numpy_api import inverse
 from comok.worlds.gripper import GripperHandles
 from comok.worlds.mj import pos_mat_to_pose, require_mujoco
 from comok.worlds.robot import RobotSpec
@@ -80,12 +77,6 @@ class ArmScene:
     def dof(self) -> int:
         return len(self.qadr)
 
-    def require_joints(self, q: Sequence[float] | Joints, what: str = "q") -> Joints:
-        arr = np.asarray(q, dtype=np.float64)
-        if arr.shape != (self.dof,) or not np.all(np.isfinite(arr)):
-            raise InvalidInputError(what, f"must be {self.dof} finite joint values [rad], got shape {arr.shape}")
-        return arr
-
     def within_limits(self, q: Joints) -> bool:
         return bool(np.all(q >= self.lower - 1e-9) and np.all(q <= self.upper + 1e-9))
 
@@ -107,7 +98,9 @@ class ArmScene:
             d.qpos[self._finger_adr] = opening / 2
         mujoco.mj_kinematics(m, d)
         if attached is not None and not attached.deformable:
-            self._check.set_pose(attached.name, self.tcp_pose_now() @ attached.T_tcp_obj)
+            # the held object follows the TCP: one more kinematics pass, not a full mj_forward
+            self._check.set_pose(attached.name, self.tcp_pose_now() @ attached.T_tcp_obj, forward=False)
+            mujoco.mj_kinematics(m, d)
 
     def tcp_pose_now(self) -> Pose:
         d = self._check.data
@@ -155,11 +148,6 @@ class ArmScene:
     def valid(self, q: Joints, attached: Attachment | None = None, hand_free: bool = False) -> bool:
         """Within the joint limits and collision-free."""
         return self.within_limits(q) and not self.collisions(q, attached, hand_free)
-
-    def base_frame(self, T_w_x: Pose) -> Pose:
-        """``T_base_x`` from a world-frame pose."""
-        result: Pose = inverse(self.T_w_base) @ T_w_x
-        return result
 
 
 def _subtree(m: Any, root: int) -> set[int]:

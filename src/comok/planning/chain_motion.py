@@ -12,7 +12,6 @@ backs off :data:`RETREAT` [m] along its approach axis.
 
 from __future__ import annotations
 
-import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
@@ -56,7 +55,6 @@ class ChainPlan:
     chain: ActionChain
     q_start: Joints
     segments: list[Segment] = field(default_factory=list)
-    seconds: float = 0.0
 
     @property
     def joint_length(self) -> float:
@@ -73,7 +71,6 @@ def plan_chain(
         MotionError: ``UnreachableError`` / ``InCollisionError`` / ``NoPathError``, naming the stage.
     """
     cfg = config or MotionConfig()
-    start = time.perf_counter()
     scene.refresh()
     plan = ChainPlan(chain, np.asarray(q_start, np.float64).copy())
     q = plan.q_start
@@ -113,7 +110,6 @@ def plan_chain(
             back = plan_cartesian(scene, ik, q, T_back, None, cfg, what=f"{name} retreat")
             plan.segments.append(Segment("straight", i, back))
             q = back[-1]
-    plan.seconds = time.perf_counter() - start
     return plan
 
 
@@ -179,7 +175,6 @@ class Selection:
     failures: list[tuple[int, MotionError]] = field(default_factory=list)
     feasible: int = 0
     tried: int = 0
-    seconds: float = 0.0
 
     @property
     def dominant_failure(self) -> str | None:
@@ -198,7 +193,6 @@ def select_plan(
 ) -> Selection:
     """Plan the candidates in ranked order (at most ``max_tries``, stopping once ``enough`` are
     feasible) and keep the feasible plan with the shortest joint path (the paper's rule)."""
-    start = time.perf_counter()
     out = Selection(None, None)
     best: tuple[float, int, ChainPlan] | None = None
     for index, chain in enumerate(candidates[:max_tries]):
@@ -215,5 +209,4 @@ def select_plan(
             break
     if best is not None:
         out.plan, out.index = best[2], best[1]
-    out.seconds = time.perf_counter() - start
     return out

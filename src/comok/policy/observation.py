@@ -28,6 +28,8 @@ from comok.errors import InvalidInputError
 from comok.planning.task_planner import Plan
 from comok.sensors import PointCloud
 
+INSTANCES_FOUND = "instances_found"
+"""Batch entry (int) of :func:`batch_from_cloud`: the most instances grounded for one region."""
 SUPPORT = "table"
 SUPPORT_BAND = 0.01  # [m]
 DEFAULT_POINTS = 4096
@@ -98,7 +100,7 @@ def batch_from_cloud(
     man, env = np.zeros((S, P), bool), np.zeros((S, P), bool)
     stage_mask, frame_mask = np.arange(S) < len(plan.stages), np.zeros((S, K), bool)
     is_gripper, deformable, texts = np.zeros(S, bool), np.zeros(S, bool), [""] * S
-    learned = _learned_regions(cloud, plan, (points - centre) / scale, scale, grounder, hypothesis)
+    learned, found = _learned_regions(cloud, plan, (points - centre) / scale, scale, grounder, hypothesis)
     for s, stage in enumerate(plan.stages):
         for masks, name, role in ((man, stage.manipulated, 0), (env, stage.env, 1)):
             where = f"stage {s + 1} o_{'manipulated' if role == 0 else 'env'}"
@@ -119,6 +121,7 @@ def batch_from_cloud(
         keys.T_AUG: torch.eye(4)[None],
         keys.TASK_TEXT: [plan.task_text],
         keys.STAGE_TEXTS: [texts],
+        INSTANCES_FOUND: found,
     }
     return batch, cloud
 
@@ -135,34 +138,37 @@ def _queries(cloud: PointCloud, plan: Plan) -> list[tuple[int, int, str]]:
 
 def _learned_regions(
     cloud: PointCloud, plan: Plan, points_norm: NDArray[np.float64], scale: float, grounder: Any, hypothesis: int
-) -> dict[tuple[int, int], NDArray[np.bool_]]:
+) -> tuple[dict[tuple[int, int], NDArray[np.bool_]], int]:
+    """The grounded masks of the unlabelled regions (instance ``hypothesis`` of each), and the most
+    instances found for any of them (1 when nothing is grounded)."""
     queries = _queries(cloud, plan)
     if grounder is None or not queries:
-        return {}
+        return {}, 1
     found = grounder.instances(points_norm, scale, [(text, role) for _, role, text in queries])
     out = {}
     for (s, role, _), instances in zip(queries, found, strict=True):
         if not instances:
+            name = plan.stages[s].manipulated if role == 0 else plan.stages[s].env
             raise InvalidInputError(
                 f"stage {s + 1} o_{'manipulated' if role == 0 else 'env'}",
-                f"the grounding model finds no {plan.stages[s].manipulated if role == 0 else plan.stages[s].env!r} "
-                "in the cloud",
+                f"the grounding model finds no {name!r} in the cloud",
                 "check that the object is in view, or label its points",
             )
         out[(s, role)] = instances[min(hypothesis, len(instances) - 1)]
-    return out
+    return out, max(len(f) for f in found)
+
+
+def hypothesis_count(batch: dict[str, Any], limit: int = 3) -> int:
+    """How many region hypotheses a batch from :func:`batch_from_cloud` admits: the most instances
+    the grounding model found for any unlabelled region (two mugs: 2), at most ``limit``."""
+    return max(1, min(limit, int(batch.get(INSTANCES_FOUND, 1))))
 
 
 def region_hypotheses(cloud: PointCloud, plan: Plan, grounder: Any, num_points: int = DEFAULT_POINTS,
                       seed: int = 0, limit: int = 3) -> int:  # fmt: skip
-    """How many region hypotheses the cloud admits: the most instances the grounding model finds
-    for any unlabelled region (two mugs: 2), at most ``limit``; 1 when every region is labelled."""
+    """:func:`hypothesis_count` of the cloud's batch; 1 when every region is labelled."""
     if grounder is None or not _queries(cloud, plan):
         return 1
-    batch, resampled = batch_from_cloud(cloud, plan, len(plan.stages), max(s.frames for s in plan.stages),
-                                        num_points, seed, grounder)  # fmt: skip
-    points = batch[keys.POINTS][0].numpy().astype(np.float64)
-    scale = float(batch[keys.SCALE][0])
-    queries = _queries(resampled, plan)
-    found = grounder.instances(points, scale, [(text, role) for _, role, text in queries])
-    return max(1, min(limit, max(len(f) for f in found)))
+    frames = max(s.frames for s in plan.stages)
+    batch, _ = batch_from_cloud(cloud, plan, len(plan.stages), frames, num_points, seed, grounder)
+    return hypothesis_count(batch, limit)

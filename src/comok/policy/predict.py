@@ -112,13 +112,15 @@ def predict_cloud(
     label. When the grounding finds several instances (two mugs), each region hypothesis gets its
     own candidates (the sampler's count each) and all are ranked together.
     """
-    from comok.policy.observation import batch_from_cloud, region_hypotheses
+    from comok.policy.observation import batch_from_cloud, hypothesis_count
 
     cfg = policy.model.cfg
     manipulated = [s.manipulated for s in plan.stages]
     chains: list[ActionChain] = []
-    for k in range(region_hypotheses(cloud, plan, grounder, seed=seed)):
-        batch, _ = batch_from_cloud(cloud, plan, cfg.s_max, cfg.k_max, seed=seed, grounder=grounder, hypothesis=k)
+    batch, _ = batch_from_cloud(cloud, plan, cfg.s_max, cfg.k_max, seed=seed, grounder=grounder)
+    for k in range(hypothesis_count(batch)):
+        if k > 0:
+            batch, _ = batch_from_cloud(cloud, plan, cfg.s_max, cfg.k_max, seed=seed, grounder=grounder, hypothesis=k)
         generator = torch.Generator().manual_seed(seed + 1000 * k)
         chains += predict_batch(policy, batch, [manipulated], sampler, generator)[0]
     return sorted(chains, key=lambda c: -(c.score if c.score is not None else -np.inf))

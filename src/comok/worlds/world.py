@@ -105,8 +105,9 @@ class World:
         i = self.body_id(name)
         return pos_mat_to_pose(self.data.xpos[i], self.data.xmat[i])
 
-    def set_pose(self, name: str, T_w_obj: Pose) -> None:
-        """Teleport body ``name`` (it must have a free joint) to ``T_w_obj`` and zero its velocity."""
+    def set_pose(self, name: str, T_w_obj: Pose, forward: bool = True) -> None:
+        """Teleport body ``name`` (it must have a free joint) to ``T_w_obj`` and zero its velocity;
+        ``mj_forward`` follows unless ``forward`` is False (the caller updates what it needs)."""
         mujoco = require_mujoco()
         body = self.model.body(self.body_id(name))
         joint = int(body.jntadr[0])
@@ -116,7 +117,8 @@ class World:
         pos, quat = pose_to_pos_quat(T_w_obj)
         self.data.qpos[qadr : qadr + 7] = np.concatenate([pos, quat])
         self.data.qvel[vadr : vadr + 6] = 0.0
-        mujoco.mj_forward(self.model, self.data)
+        if forward:
+            mujoco.mj_forward(self.model, self.data)
 
     def scratch(self) -> World:
         """The same model with a copy of the current state, for kinematic checks that must not
