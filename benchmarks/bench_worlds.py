@@ -116,7 +116,8 @@ def main() -> None:
     }
     columns = ["task", "expert success", "wrong chain fails", "s / scene", "GT chains", "steps/s", "cloud [ms]"]
     rows = ["| " + " | ".join(columns) + " |", "|" + "---|" * len(columns)]
-    for task in args.tasks:
+    complete = [t for t in TASK_NAMES if all((t, s, args.split) in done for s in range(args.scenes))]
+    for task in complete:  # every task with all its scenes done, not only this run's
         recs = [done[(task, s, args.split)] for s in range(args.scenes)]
         fig = speed(task, args.split)
         entry = {

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import json
 import math
@@ -11,11 +12,14 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
+import torch
 
 from comok.errors import InvalidInputError
 from comok.policy import text as text_module
-from comok.policy.checkpoint import RAW_WEIGHTS, STATE, WEIGHTS, load_policy
-from comok.policy.trainer import RunConfig, TrainConfig, lr_factor, train
+from comok.policy.checkpoint import RAW_WEIGHTS, STATE, WEIGHTS, load_policy, load_weights
+from comok.policy.config import PolicyConfig
+from comok.policy.model import ComokPolicy
+from comok.policy.trainer import RunConfig, TrainConfig, load_run_config, lr_factor, train
 from tests.policy.synthetic import TINY, FakeSentenceModel, make_dataset
 
 CONFIG = RunConfig(
@@ -127,6 +131,37 @@ def test_resume_can_move_the_end_of_the_run(runs: Runs, tmp_path: Path, monkeypa
     assert saved["train"]["steps"] == 6 and saved["horizon_changed_at"] == [4] and saved["step"] == 6
 
 
+def test_init_starts_a_new_run_from_a_model(runs: Runs, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr(text_module, "_MODEL", FakeSentenceModel())
+    source = load_policy(runs.whole)
+    # the source model's own sizes win; an extension (pose_fourier) may be added
+    other_policy = dataclasses.replace(TINY, width=2 * TINY.width, pose_fourier=True)
+    # one step at a vanishing learning rate: the weights stay the source's EMA weights
+    still = dataclasses.replace(CONFIG.train, steps=1, lr=1e-12, warmup=1)
+    config = RunConfig(policy=other_policy, train=still)
+    run = train(runs.data, tmp_path / "tuned", config, progress=False, init=runs.whole)
+    extended = dataclasses.replace(TINY, pose_fourier=True)
+    raw = ComokPolicy(extended)
+    load_weights(raw, run / "checkpoints" / "step_0000001" / RAW_WEIGHTS)
+    weights = raw.state_dict()
+    for name, a in source.model.state_dict().items():
+        assert torch.allclose(a, weights[name], atol=1e-9), name
+    # the added projection starts (and, at this learning rate, stays) at zero: the same function
+    extra = {n: t for n, t in weights.items() if n not in source.model.state_dict()}
+    assert set(extra) == {"pose_position.weight", "pose_position.bias"}
+    assert all(float(t.abs().max()) < 1e-9 for t in extra.values())
+    saved = json.loads((run / "config.json").read_text())
+    assert saved["init_from"] == str(source.path) and saved["init_step"] == 4
+    assert PolicyConfig.from_dict(saved["policy"]) == extended
+    # a schedule of its own, and resuming keeps the record
+    tuned = train(runs.data, tmp_path / "tuned2", CONFIG, progress=False, max_steps=2, init=runs.whole)
+    train(runs.data, tuned, None, resume=True, progress=False)
+    assert [r["step"] for r in metrics(tuned)] == [1, 2, 3, 4]
+    assert json.loads((tuned / "model" / "config.json").read_text())["init_from"] == str(source.path)
+    with pytest.raises(InvalidInputError, match="drop --init"):
+        train(runs.data, tuned, None, resume=True, progress=False, init=runs.whole)
+
+
 def test_run_config_from_dict_rejects_unknown_keys() -> None:
     with pytest.raises(InvalidInputError, match=r"config\.train: unknown keys \['stepz'\]") as info:
         RunConfig.from_dict({"train": {"stepz": 3}})
@@ -154,3 +189,9 @@ def test_lr_factor_warms_up_linearly_then_follows_a_cosine() -> None:
     decay = [lr_factor(s, tc) for s in range(10, 111)]
     assert all(b < a for a, b in itertools.pairwise(decay))
     assert lr_factor(0, TrainConfig(steps=5, warmup=0)) == pytest.approx(1.0)  # no warm-up
+
+
+@pytest.mark.parametrize("name", ["default.json", "finetune.json"])
+def test_configs_in_the_repository_load(name: str) -> None:
+    cfg = load_run_config(Path(__file__).parents[2] / "configs" / name)
+    assert cfg.train.steps > 0 and cfg.policy.width % cfg.policy.heads == 0

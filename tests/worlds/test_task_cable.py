@@ -72,27 +72,30 @@ def test_ground_truth_is_the_valid_set_on_the_rope(scene, chains) -> None:  # ty
         grasp, insert = chain.stages
         assert grasp.is_gripper and insert.manipulated == ci.ROPE and insert.deformable
         assert grasp.num_frames == 2 and insert.num_frames == 2
-        # The keypoint is the patch frame of a rope vertex at scene time.
+        # The keypoint is the patch frame of a rope vertex at scene time, x towards the inserted free end.
         T_w_aff = insert.T_affordance
         i = ropes.nearest_vertex(pts, T_w_aff[:3, 3])
-        assert np.allclose(T_w_aff, ropes.patch_frame(pts, i))
+        T_w_patch = ropes.patch_frame(pts, i)
+        towards_higher = bool(T_w_aff[:3, 0] @ T_w_patch[:3, 0] > 0)
+        turned = T_w_patch if towards_higher else T_w_patch @ np.diag([-1.0, -1.0, 1.0, 1.0])
+        assert np.allclose(T_w_aff, turned)
         # Top-down grasp over that vertex, fingers closing across the rope, pre-grasp straight above.
         T_w_tcp = grasp.T_action_seq[-1]
         assert np.allclose(T_w_tcp[:2, 3], pts[i, :2]) and pts[i, 2] <= T_w_tcp[2, 3] < 0.02
         assert np.allclose(T_w_tcp[:3, 2], [0, 0, -1]) and abs(T_w_tcp[:3, 1] @ T_w_aff[:3, 0]) < 1e-9
         assert np.allclose(grasp.T_action_seq[0][:3, 3] - T_w_tcp[:3, 3], [0, 0, 0.10])
         # Insert: the patch on the slot's axis beside the clamp, low in the slot, the rope along the slot,
-        # its free end pointing into the slot; pre-insert straight above.
+        # the keypoint's x (its free end) pointing into the slot; pre-insert straight above.
         pre, ins = insert.T_action_seq
         direction = round(float(ins[:3, 0] @ T_w_slot[:3, 0]))
         assert np.allclose(ins[:3, 2], [0, 0, 1]) and abs(direction) == 1
         assert np.allclose(pre[:3, 3] - ins[:3, 3], [0, 0, ci.PRE_INSERT])
         p_slot = (ins[:3, 3] - T_w_slot[:3, 3]) @ T_w_slot[:3, :3]
         assert abs(p_slot[1]) < 1e-9 and -depth < p_slot[2] < 0.0 and abs(p_slot[0]) > length / 2
-        into_slot = p_slot[0] * direction < 0  # the patch x points at the slot: the higher-index side goes in
-        free_end = after[i] if into_slot else before[i]
+        assert p_slot[0] * direction < 0  # outside the clamp, behind the slot along the keypoint's x
+        free_end = after[i] if towards_higher else before[i]
         assert length + info["finger_half_length"] <= free_end <= length + 0.04
-        seen.add((i, direction, bool(into_slot), round(float(T_w_tcp[:3, 0] @ T_w_aff[:3, 0]))))
+        seen.add((i, direction, towards_higher, round(float(T_w_tcp[:3, 0] @ T_w_aff[:3, 0]))))
     assert len(seen) == len(chains)  # no duplicates
     # Both slot directions and both grasp rotations occur, and either end of the rope can be inserted.
     assert {s[1] for s in seen} == {-1, 1} and {s[3] for s in seen} == {-1, 1}

@@ -21,6 +21,11 @@ def register(sub: Any) -> None:
     p.add_argument("--batch-size", type=int, help="override train.batch_size")
     p.add_argument("--workers", type=int, help="override train.workers (DataLoader processes)")
     p.add_argument("--resume", action="store_true", help="continue from the run's latest checkpoint")
+    p.add_argument(
+        "--init",
+        metavar="MODEL",
+        help="start from this model's weights (model, run or checkpoint folder; 'default': the shipped one)",
+    )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(run=run_train)
 
@@ -62,8 +67,20 @@ def run_train(args: argparse.Namespace) -> int:
         if args.resume:
             raise InvalidInputError("--resume", "takes its config from the checkpoint", "drop --batch-size")
         cfg = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, **overrides))
+    init = None
+    if args.init is not None:
+        from comok.policy.checkpoint import DEFAULT_MODEL
+
+        init = DEFAULT_MODEL if args.init == "default" else args.init
     run = train(
-        args.data, args.out, cfg, resume=args.resume, progress=not args.no_progress, horizon=horizon, workers=workers
+        args.data,
+        args.out,
+        cfg,
+        resume=args.resume,
+        progress=not args.no_progress,
+        horizon=horizon,
+        workers=workers,
+        init=init,
     )
     print(f"trained: {run / 'model'} (metrics in {run / 'metrics.jsonl'})")
     return 0

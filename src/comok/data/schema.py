@@ -24,7 +24,7 @@ from comok.action import GRIPPER, ActionChain, Stage
 from comok.errors import InvalidInputError
 from comok.tasks import TASK_NAMES, check_task_name
 
-GENERATOR_VERSION = "comok.data/2"
+GENERATOR_VERSION = "comok.data/3"  # 3: cable-insertion keypoints point to the inserted end; 1 cm floor gap
 """Written into every sample; bump it when generation changes what a seed produces."""
 SPLITS: tuple[str, ...] = ("train", "heldout")
 NO_INSTANCE = -1

@@ -21,7 +21,7 @@ from comok.planning.arm import ArmScene
 from comok.planning.chain_motion import ChainPlan, Segment
 from comok.planning.ik import IKSolver
 from comok.planning.motion import MotionConfig, plan_cartesian, time_parameterize
-from comok.worlds.floating import actuate_gripper
+from comok.worlds.floating import RELEASE_HOLD, actuate_gripper
 from comok.worlds.gripper import GripperHandles
 from comok.worlds.mj import require_mujoco
 from comok.worlds.robot import RobotSpec
@@ -92,16 +92,16 @@ class ArmExecutor:
                 break
             self._step()
 
-    def grip(self, close: bool, opening: float | None = None, settle: float = 0.4) -> None:
+    def grip(self, close: bool, opening: float | None = None, settle: float = 0.4, hold: float = 0.0) -> None:
         before = self.world.data.time
-        actuate_gripper(self.world, self._grip, self.handles, close, settle, opening, self.on_grip)
+        actuate_gripper(self.world, self._grip, self.handles, close, settle, opening, self.on_grip, hold)
         self.sim_seconds += float(self.world.data.time - before)
 
     def run_segment(self, segment: Segment) -> None:
         if segment.kind == "close":
             self.grip(close=True)
-        elif segment.kind == "open":
-            self.grip(close=False, opening=segment.opening)
+        elif segment.kind in ("open", "release"):
+            self.grip(close=False, opening=segment.opening, hold=RELEASE_HOLD if segment.kind == "release" else 0.0)
         elif segment.path is not None:
             cfg = self.config
             self.follow(segment.path, cfg.velocity if segment.kind == "free" else cfg.cartesian_velocity)

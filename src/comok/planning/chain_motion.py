@@ -36,7 +36,8 @@ RETREAT = 0.10  # [m] back along the approach axis after a release
 @dataclass(frozen=True)
 class Segment:
     """One step of a plan: a joint path to follow (``kind`` ``"free"`` or ``"straight"``) or a
-    gripper action (``"close"`` / ``"open"`` to ``opening`` [m])."""
+    gripper action (``"close"``; ``"open"`` to ``opening`` [m] before a grasp; ``"release"``: hold
+    still, then open to ``opening``)."""
 
     kind: str
     stage: int
@@ -105,7 +106,7 @@ def plan_chain(
             if attached is not None:
                 scene.set_joints(q, attached)  # leave the object where it is released
             attached = None
-            plan.segments.append(Segment("open", i, opening=release_opening))
+            plan.segments.append(Segment("release", i, opening=release_opening))
             T_back = scene.tcp_pose(q) @ _along_z(-RETREAT)
             back = plan_cartesian(scene, ik, q, T_back, None, cfg, what=f"{name} retreat")
             plan.segments.append(Segment("straight", i, back))

@@ -38,6 +38,11 @@ class PolicyConfig:
         text_dim: Width of the sentence embeddings.
         rotation_sigma_data: Spread [rad] of the clean rotations in the rotation preconditioning
             (:func:`comok.policy.model.denoising_vector`).
+        pose_fourier: Pose tokens also get the Fourier encoding of their translation (the one the
+            point tokens' centres get), so that attention can compare a pose's position with the
+            points' at the encoding's resolution (~1 cm wavelength at 8 bands). Its projection
+            starts at zero: a model trained without it can start a run with it
+            (:data:`EXTENSIONS`), computing the same function at the first step.
     """
 
     width: int = 128
@@ -56,6 +61,7 @@ class PolicyConfig:
     stage_attention_mask: bool = False
     text_dim: int = TEXT_DIM
     rotation_sigma_data: float = 1.0
+    pose_fourier: bool = False
 
     def __post_init__(self) -> None:
         positive = (
@@ -87,6 +93,10 @@ class PolicyConfig:
         if not 0 < self.s_min < 1:
             raise InvalidInputError("policy.s_min", f"must be in (0, 1), got {self.s_min!r}")
 
+    def extended(self, other: PolicyConfig) -> PolicyConfig:
+        """This config with ``other``'s :data:`EXTENSIONS` (what a warm start may add)."""
+        return dataclasses.replace(self, **{k: getattr(other, k) for k in EXTENSIONS})
+
     @property
     def num_regions(self) -> int:
         """Region slots: o_manipulated and o_env of each stage."""
@@ -107,3 +117,8 @@ class PolicyConfig:
         if unknown:
             raise InvalidInputError("policy config", f"unknown keys {unknown}", f"valid keys: {sorted(names)}")
         return cls(**data)
+
+
+EXTENSIONS: tuple[str, ...] = ("pose_fourier",)
+"""Options whose parameters start at zero, so that weights trained without them still load (the
+new parameters keep their zero initialisation) and compute the same function."""

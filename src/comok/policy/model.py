@@ -167,6 +167,11 @@ class ComokPolicy(nn.Module):
         self.kind_embed = nn.Embedding(3, W)  # object, gripper, deformable
         self.stage_text_proj = nn.Linear(cfg.text_dim, W)
         self.pose_in = nn.Sequential(nn.Linear(9, W), nn.GELU(), nn.Linear(W, W))
+        self.pose_position: nn.Linear | None = None
+        if cfg.pose_fourier:  # see PolicyConfig.pose_fourier; zero start keeps warm starts exact
+            self.pose_position = nn.Linear(2 * 3 * cfg.fourier_bands, W)
+            nn.init.zeros_(self.pose_position.weight)
+            nn.init.zeros_(self.pose_position.bias)
         self.level_in = nn.Sequential(nn.Linear(2 * cfg.fourier_bands, W), nn.GELU(), nn.Linear(W, W))
         self.decoder = nn.ModuleList(DecoderLayer(W, cfg.heads, cfg.mlp_ratio) for _ in range(cfg.decoder_layers))
         self.out_norm, self.out = nn.LayerNorm(W), nn.Linear(W, 9)  # translation (3), rotation (6D)
@@ -236,6 +241,8 @@ class ComokPolicy(nn.Module):
             + self.level_in(fourier_features(level[..., None], self.cfg.fourier_bands))[:, :, None]
             + memory.pose_context[:, None]
         )
+        if self.pose_position is not None:
+            h = h + self.pose_position(fourier_features(T[..., :3, 3], self.cfg.fourier_bands))
         cross = memory.cross_allowed
         if cross.shape[1] > 1:  # per-slot stage masks: repeat for every chain
             cross = cross.repeat(1, N, 1)

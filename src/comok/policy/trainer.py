@@ -87,6 +87,10 @@ class TrainConfig:
             check_task_name(t)
 
 
+INIT_KEYS = ("init_from", "init_step")
+"""Where a run started from ``init`` came from (kept in its saved config across resumes)."""
+
+
 @dataclass(frozen=True)
 class RunConfig:
     """Everything a run depends on; saved as ``RUN/config.json``."""
@@ -106,7 +110,8 @@ class RunConfig:
     def from_dict(cls, data: Mapping[str, Any]) -> RunConfig:
         """Sections ``policy``, ``train``, ``augment``; missing keys take defaults, unknown keys are errors."""
         unknown = sorted(
-            set(data) - {"policy", "train", "augment", "format", "data", "step", "commit", "horizon_changed_at"}
+            set(data)
+            - {"policy", "train", "augment", "format", "data", "step", "commit", "horizon_changed_at", *INIT_KEYS}
         )
         if unknown:
             raise InvalidInputError("config", f"unknown sections {unknown}", "use policy, train, augment")
@@ -222,6 +227,17 @@ def distributed() -> tuple[int, int, torch.device]:
     return rank, world, torch.device("cpu")
 
 
+def load_extended(model: ComokPolicy, source: ComokPolicy) -> None:
+    """Copy ``source``'s weights into ``model``, whose config may add :data:`EXTENSIONS`: their
+    parameters are the only ones allowed to be missing from ``source`` and keep their zero start."""
+    missing, unexpected = model.load_state_dict(source.state_dict(), strict=False)
+    extension = {n for n, _ in model.named_parameters() if n.startswith("pose_position.")}
+    if unexpected or set(missing) - extension:
+        raise InvalidInputError(
+            "init", f"weights do not fit the config (missing {sorted(set(missing) - extension)}, extra {unexpected})"
+        )
+
+
 def latest_checkpoint(run: Path) -> Path | None:
     found = sorted((run / "checkpoints").glob("step_*[0-9]"))
     return found[-1] if found else None
@@ -236,6 +252,7 @@ def train(
     max_steps: int | None = None,
     horizon: int | None = None,
     workers: int | None = None,
+    init: str | os.PathLike[str] | None = None,
 ) -> Path:
     """Train (or resume) a run in ``out``; returns the run folder. ``max_steps`` stops early
     (after that many steps of this call) without changing the schedule, e.g. to test resuming.
@@ -243,7 +260,10 @@ def train(
     that many steps: the resumed run is then no longer the uninterrupted one, and the saved
     config says so (``train.steps`` and ``horizon_changed_at``). ``workers`` overrides
     ``train.workers`` (also on resume: each batch is drawn from its step's seed, so the number of
-    loader processes changes speed only)."""
+    loader processes changes speed only). ``init`` (a model folder, run folder or checkpoint, e.g.
+    the shipped default) starts a new run from that model's EMA weights and policy config, with a
+    fresh optimizer and schedule: fine-tuning on one's own data; the saved config records it
+    (``init_from``, ``init_step``)."""
     run = Path(out)
     rank, world, device = distributed()
     start, state, changed, last = 0, None, None, None
@@ -266,6 +286,14 @@ def train(
     elif latest_checkpoint(run) is not None:
         raise InvalidInputError(str(run), "already holds checkpoints", "pass --resume, or choose a new --out")
     cfg = config or RunConfig()
+    start_from = None
+    if init is not None:
+        if resume:
+            raise InvalidInputError("init", "a resumed run continues its own weights", "drop --init or --resume")
+        from comok.policy.checkpoint import load_policy
+
+        start_from = load_policy(init)
+        cfg = dataclasses.replace(cfg, policy=start_from.model.cfg.extended(cfg.policy))
     if workers is not None:
         cfg = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, workers=workers))
     tc = cfg.train
@@ -278,11 +306,16 @@ def train(
     dataset = ComokDataset(data, loader_cfg)
     if len(dataset) == 0:
         raise InvalidInputError(str(data), "no samples with a label set", "generate data with `comok generate`")
-    texts = TextCache() if last is None else TextCache.load(last / ckpt.TEXTS)
+    if start_from is not None:
+        texts = start_from.texts
+    else:
+        texts = TextCache() if last is None else TextCache.load(last / ckpt.TEXTS)
     texts.add(dataset_texts(dataset))
 
     torch.manual_seed(tc.seed)
     model = ComokPolicy(cfg.policy).to(device)
+    if start_from is not None:
+        load_extended(model, start_from.model)
     ema = copy.deepcopy(model).requires_grad_(False)
     optimizer = torch.optim.AdamW(model.parameters(), lr=tc.lr, weight_decay=tc.weight_decay)
     scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda s: lr_factor(s, tc))
@@ -303,6 +336,11 @@ def train(
     resolved = {**cfg.to_dict(), "data": [str(p) for p in ([data] if isinstance(data, str | os.PathLike) else data)]}
     if resume and changed:
         resolved["horizon_changed_at"] = changed
+    if start_from is not None:
+        resolved.update(init_from=str(start_from.path), init_step=start_from.config.get("step"))
+    elif resume and last is not None:
+        saved_init = ckpt.read_config(last)
+        resolved.update({k: saved_init[k] for k in INIT_KEYS if k in saved_init})
     if rank == 0:
         run.mkdir(parents=True, exist_ok=True)
         truncate_metrics(run / "metrics.jsonl", start)

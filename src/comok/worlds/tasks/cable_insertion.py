@@ -18,14 +18,20 @@ line, x along the rope, fingers closing across it, pre-grasp 10 cm above. The fi
 :data:`FINGERTIP_CLEARANCE` above the table, over the centre line (the rope is held between the
 fingertips, about 11 - 14 mm below the TCP).
 
-Stage 2 (rope, ``deformable=True``; keypoint = ``ropes.patch_frame(points, i)`` at scene time, x
-along the rope): ``[pre-insert, insert]``, vertical. The pads are wider than any slot, so the hand
-stays outside the clamp: insert puts the patch origin on the slot's axis just outside one end of
-the clamp (fingers :data:`ENTRY_GAP` from it), :data:`FLOOR_GAP` above the slot floor, x along the
-slot, so that the rope's free end beyond the patch lies along the slot; pre-insert is
-:data:`PRE_INSERT` above it. For a slot frame ``S`` of ``"slot_set"`` the frame is ``S`` moved by
-``-entry`` along its x (the higher-index side runs through the slot) or ``+entry`` (the lower-index
-side does), ``entry`` = half the slot length + finger half-length + gap.
+Stage 2 (rope, ``deformable=True``; keypoint = the patch frame of vertex ``i`` at scene time,
+``ropes.patch_frame(points, i)`` turned by pi about its z where needed so that x points along the
+rope towards the free end that goes into the slot): ``[pre-insert, insert]``, vertical. The
+keypoint is thus defined by what the cloud shows (which end is inserted), not by the rope's
+hidden vertex order. The pads are wider than any slot, so the hand stays outside the clamp:
+insert puts the patch origin on the slot's axis just outside one end of the clamp (fingers
+:data:`ENTRY_GAP` from it), :data:`FLOOR_GAP` above the slot floor, x along the slot, so that the
+rope's free end beyond the patch (along the keypoint's +x) lies along the slot; pre-insert is
+:data:`PRE_INSERT` above it. (Stopping the patch higher, so that the drooping free end touches
+down rather than being pushed, was measured worse, before the release hold: expert success over
+held-out scenes 88 of 100 with a 4 mm floor gap and 82 of 96 with 10 mm, against 91 of 100 with
+1 mm.) For a slot frame ``S`` of
+``"slot_set"`` the frame is ``S`` moved by ``-entry`` along its x, ``entry`` = half the slot
+length + finger half-length + gap.
 
 Ground truth (the full valid set): a hanging rope is controlled only within about its bending
 length (2.5 - 3 cm) of the grasp, so the grasp point decides what can be inserted: the free end
@@ -234,15 +240,14 @@ def grasp_tcp(points: NDArray[np.float64], i: int, flip: bool, tcp_height: float
     return T
 
 
-def insert_frames(T_w_slot: Pose, entry: float, height: float, exit_side: bool = False) -> Pose:
+def insert_frames(T_w_slot: Pose, entry: float, height: float) -> Pose:
     """Stage-2 frames ``(2, 4, 4)`` for one slot direction: pre-insert (:data:`PRE_INSERT` above) and insert.
 
-    Insert: the patch origin on the slot's axis ``entry`` [m] before the slot frame's centre (at
-    ``-entry`` along its x, outside the clamp), ``height`` [m] below the slot top (negative: above),
-    x along the slot's x: the rope's higher-index side runs through the slot. With ``exit_side`` the
-    frame is at ``+entry`` with the same orientation: the lower-index side runs through the slot.
+    Insert: the keypoint's origin on the slot's axis ``entry`` [m] before the slot frame's centre
+    (at ``-entry`` along its x, outside the clamp), ``height`` [m] below the slot top (negative:
+    above), x along the slot's x: the rope beyond the keypoint's +x runs through the slot.
     """
-    T_ins = T_w_slot @ translation(entry if exit_side else -entry, 0.0, -height)
+    T_ins = T_w_slot @ translation(-entry, 0.0, -height)
     return np.stack([T_ins @ translation(0.0, 0.0, PRE_INSERT), T_ins])
 
 
@@ -267,14 +272,14 @@ def ground_truth(scene: TaskScene) -> list[ActionChain]:
     check = scene.world.scratch()
     chains = []
     for i in range(len(points)):
-        T_w_aff = ropes.patch_frame(points, i)
-        ends = ((False, after[i]), (True, before[i]))  # (exit_side, free length through the slot)
-        sides = [exit_side for exit_side, length in ends if stub_min <= length <= stub_min + STUB_BAND]
-        for flip in (False, True) if sides else ():
+        T_w_patch = ropes.patch_frame(points, i)  # x towards the higher indices
+        ends = ((T_w_patch, after[i]), (T_w_patch @ rotation((0, 0, 1), math.pi), before[i]))
+        keypoints = [T for T, length in ends if stub_min <= length <= stub_min + STUB_BAND]  # x to the free end
+        for flip in (False, True) if keypoints else ():
             T_w_tcp = grasp_tcp(points, i, flip, reach + FINGERTIP_CLEARANCE)
             stage1 = Stage.gripper(STAGE_TEXTS[0], np.stack([pregrasp_pose(T_w_tcp), T_w_tcp]))
-            for T_w_slot, exit_side in itertools.product(info["T_w_slot_set"], sides):
-                frames = insert_frames(T_w_slot, entry, slot_depth - radius - FLOOR_GAP, exit_side)
+            for T_w_slot, T_w_aff in itertools.product(info["T_w_slot_set"], keypoints):
+                frames = insert_frames(T_w_slot, entry, slot_depth - radius - FLOOR_GAP)
                 chain = ActionChain((stage1, Stage.held(STAGE_TEXTS[1], ROPE, T_w_aff, frames, deformable=True)))
                 if _feasible(check, handles.base_body, chain, T_base_tcp, points[max(i - 1, 0) : i + 2], info):
                     chains.append(chain)
