@@ -12,11 +12,13 @@ import pytest
 
 from comok.action import ActionChain, Stage
 from comok.cli.main import main
+from comok.execution.arm_executor import ArmExecutor
 from comok.execution.episode import OUTCOMES, TIMING_KEYS, EpisodeConfig, run_episode
 from comok.planning.arm import ArmScene
 from comok.planning.chain_motion import select_plan
 from comok.planning.ik import IKSolver
-from comok.worlds.tasks import ground_truth, sample_scene
+from comok.worlds.floating import RELEASE_HOLD
+from comok.worlds.tasks import ground_truth, sample_scene, task_module
 
 pytest.importorskip("mujoco")
 
@@ -46,6 +48,29 @@ def test_far_candidates_fail_as_unreachable_and_the_feasible_one_is_chosen() -> 
     assert selection.plan is not None and selection.index is not None and selection.index >= 2
     only_far = select_plan(arm, ik, far, arm.current_joints())
     assert only_far.plan is None and only_far.dominant_failure == "unreachable"
+
+
+def test_a_held_stage_ends_in_a_release_that_first_holds_still() -> None:
+    chains = ground_truth(sample_scene("mug_on_rack", 0))[:4]
+    scene = sample_scene("mug_on_rack", 0, arm=True)
+    assert scene.world.robot is not None and scene.gripper is not None
+    arm = ArmScene(scene.world, scene.world.robot, scene.gripper)
+    ik = IKSolver(scene.world.robot, arm.T_w_base)
+    plan = select_plan(arm, ik, chains, arm.current_joints()).plan
+    assert plan is not None
+    kinds = [segment.kind for segment in plan.segments]
+    # preshape, reach, grasp, lift; reach, hang; release, retreat
+    assert kinds == ["open", "free", "straight", "close", "straight", "free", "straight", "release", "straight"]
+    executor = ArmExecutor(arm, ik, on_grip=scene.info.get("on_grip"))
+    for segment in plan.segments:
+        before = scene.world.data.time
+        executor.run_segment(segment)
+        if segment.kind in ("open", "release"):
+            waited = scene.world.data.time - before
+            settle = 0.4  # ArmExecutor.grip's default
+            expected = settle + (RELEASE_HOLD if segment.kind == "release" else 0.0)
+            assert waited == pytest.approx(expected, abs=2 * scene.world.model.opt.timestep)
+    assert task_module("mug_on_rack").check_success(scene, executor).success
 
 
 def test_policy_episode_reports_an_outcome_and_timings() -> None:

@@ -94,7 +94,9 @@ def test_ground_truth_is_the_valid_set_on_the_rope(scene, chains) -> None:  # ty
         assert abs(p_slot[1]) < 1e-9 and -depth < p_slot[2] < 0.0 and abs(p_slot[0]) > length / 2
         assert p_slot[0] * direction < 0  # outside the clamp, behind the slot along the keypoint's x
         free_end = after[i] if towards_higher else before[i]
-        assert length + info["finger_half_length"] <= free_end <= length + 0.04
+        entry = length / 2 + info["finger_half_length"] + ci.ENTRY_GAP
+        stub_min = entry + ci.STUB_REACH * length / 2  # the free end reaches 3/4 of the slot
+        assert stub_min <= free_end <= stub_min + ci.STUB_BAND
         seen.add((i, direction, towards_higher, round(float(T_w_tcp[:3, 0] @ T_w_aff[:3, 0]))))
     assert len(seen) == len(chains)  # no duplicates
     # Both slot directions and both grasp rotations occur, and either end of the rope can be inserted.

@@ -24,8 +24,9 @@ from comok.action import GRIPPER, ActionChain, Stage
 from comok.errors import InvalidInputError
 from comok.tasks import TASK_NAMES, check_task_name
 
-GENERATOR_VERSION = "comok.data/3"  # 3: cable-insertion keypoints point to the inserted end; 1 cm floor gap
-"""Written into every sample; bump it when generation changes what a seed produces."""
+GENERATOR_VERSION = "comok.data/4"
+"""Written into every sample; bump it when generation changes what a seed produces. 3: the
+cable-insertion keypoint's x points to the inserted end; 4: cable free ends reach 3/4 of the slot."""
 SPLITS: tuple[str, ...] = ("train", "heldout")
 NO_INSTANCE = -1
 """Instance id of ``"gripper"`` (not a point-cloud instance), of a missing ``o_env`` and of unlabelled points."""
