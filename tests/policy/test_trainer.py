@@ -160,6 +160,8 @@ def test_init_starts_a_new_run_from_a_model(runs: Runs, tmp_path: Path, monkeypa
     assert json.loads((tuned / "model" / "config.json").read_text())["init_from"] == str(source.path)
     with pytest.raises(InvalidInputError, match="drop --init"):
         train(runs.data, tuned, None, resume=True, progress=False, init=runs.whole)
+    with pytest.raises(InvalidInputError, match="keep its extensions on"):  # cannot switch one off again
+        train(runs.data, tmp_path / "off", CONFIG, progress=False, init=run)
 
 
 def test_run_config_from_dict_rejects_unknown_keys() -> None:

@@ -228,13 +228,13 @@ def distributed() -> tuple[int, int, torch.device]:
 
 
 def load_extended(model: ComokPolicy, source: ComokPolicy) -> None:
-    """Copy ``source``'s weights into ``model``, whose config may add :data:`EXTENSIONS`: their
-    parameters are the only ones allowed to be missing from ``source`` and keep their zero start."""
-    missing, unexpected = model.load_state_dict(source.state_dict(), strict=False)
-    extension = {n for n, _ in model.named_parameters() if n.startswith("pose_position.")}
-    if unexpected or set(missing) - extension:
+    """Copy ``source``'s weights into ``model``, whose config is ``source``'s with
+    :data:`~comok.policy.config.EXTENSIONS` possibly switched on (``PolicyConfig.extended``): the
+    parameters ``source`` lacks are those extensions' and keep their zero start."""
+    _, unexpected = model.load_state_dict(source.state_dict(), strict=False)
+    if unexpected:  # the source has an extension on that the config switches off
         raise InvalidInputError(
-            "init", f"weights do not fit the config (missing {sorted(set(missing) - extension)}, extra {unexpected})"
+            "init", f"the model uses parameters {unexpected} the config leaves out", "keep its extensions on"
         )
 
 
@@ -266,7 +266,7 @@ def train(
     (``init_from``, ``init_step``)."""
     run = Path(out)
     rank, world, device = distributed()
-    start, state, changed, last = 0, None, None, None
+    start, state, changed, last, saved = 0, None, None, None, {}
     if resume:
         last = latest_checkpoint(run)
         if last is None:
@@ -338,9 +338,8 @@ def train(
         resolved["horizon_changed_at"] = changed
     if start_from is not None:
         resolved.update(init_from=str(start_from.path), init_step=start_from.config.get("step"))
-    elif resume and last is not None:
-        saved_init = ckpt.read_config(last)
-        resolved.update({k: saved_init[k] for k in INIT_KEYS if k in saved_init})
+    else:  # a resumed fine-tune keeps its record
+        resolved.update({k: saved[k] for k in INIT_KEYS if k in saved})
     if rank == 0:
         run.mkdir(parents=True, exist_ok=True)
         truncate_metrics(run / "metrics.jsonl", start)
