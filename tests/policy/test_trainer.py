@@ -195,5 +195,5 @@ def test_lr_factor_warms_up_linearly_then_follows_a_cosine() -> None:
 
 @pytest.mark.parametrize("name", ["default.json", "finetune.json"])
 def test_configs_in_the_repository_load(name: str) -> None:
-    cfg = load_run_config(Path(__file__).parents[2] / "configs" / name)
-    assert cfg.train.steps > 0 and cfg.policy.width % cfg.policy.heads == 0
+    cfg = load_run_config(Path(__file__).parents[2] / "configs" / name)  # validates every section
+    assert cfg.policy.pose_fourier == (name == "finetune.json")  # what docs/policy.md says of them

@@ -231,8 +231,7 @@ def actuate_gripper(
     ``on_grip(False)`` runs before opening, ``on_grip(True)`` after closing.
 
     The hold before a release matters for a rope: pressed into the slot and let go at once, its
-    free end can still be moving and curl out (held-out cable insertion: 4 of the 9 failures of
-    100 expert runs succeed with a 0.5 s hold, and 28 of 28 successes stay successes)."""
+    free end can still be moving and curl out (see :mod:`comok.worlds.tasks.cable_insertion`)."""
     if hold > 0:
         world.step(int(hold / world.model.opt.timestep))
     ctrl = handles.closed_ctrl if close else handles.open_ctrl if opening is None else opening

@@ -27,9 +27,10 @@ insert puts the patch origin on the slot's axis just outside one end of the clam
 :data:`ENTRY_GAP` from it), :data:`FLOOR_GAP` above the slot floor, x along the slot, so that the
 rope's free end beyond the patch (along the keypoint's +x) lies along the slot; pre-insert is
 :data:`PRE_INSERT` above it. (Stopping the patch higher, so that the drooping free end touches
-down rather than being pushed, was measured worse, before the release hold: expert success over
-held-out scenes 88 of 100 with a 4 mm floor gap and 82 of 96 with 10 mm, against 91 of 100 with
-1 mm.) For a slot frame ``S`` of
+down rather than being pushed, was measured worse, before the release hold and with free ends
+reaching the far end: with ``benchmarks/bench_worlds.py``'s protocol (one ground-truth chain per
+held-out scene, drawn with the scene seed) and the constant changed, the expert succeeded in 88 of
+100 scenes with a 4 mm floor gap and 82 of 96 with 10 mm, against 91 of 100 with 1 mm.) For a slot frame ``S`` of
 ``"slot_set"`` the frame is ``S`` moved by ``-entry`` along its x, ``entry`` = half the slot
 length + finger half-length + gap.
 
@@ -38,12 +39,13 @@ length (2.5 - 3 cm) of the grasp, so the grasp point decides what can be inserte
 beyond the patch must be the rope's end, between ``stub_min`` and ``stub_min +`` :data:`STUB_BAND`,
 where a straight end ``stub_min`` long reaches :data:`STUB_REACH` of the way from the slot's centre
 to its far end (3/4 of the slot); longer free ends fold up on the jaws or out of the slot. With
-free ends reaching the far end (``STUB_REACH = 1``) the expert failed in held-out scenes 8, 10, 23,
-33, 36, 38 and 99 (all in the 6 cm slot of held-out clamp 0); with 1/2 it succeeds in all 100
-scenes 0 - 99. The set is every vertex whose lower- or higher-index side is such an end x both slot
-directions x both grasps at the vertex (rotated by pi about the approach axis), keeping the chains
-whose gripper clears the clamp and table at the grasp and along stage 2 and whose held patch clears
-the clamp: typically 1 - 2 vertices per rope end, i.e. 8 - 16 chains.
+free ends reaching the far end (``STUB_REACH = 1``) and the release hold, the benchmark's expert
+failed in held-out scenes 8, 10, 23, 33, 36, 38 (6 of scenes 0 - 57) and 99, all in the 6 cm slot
+of held-out clamp 0; with 1/2 it succeeds in all 100 scenes 0 - 99
+(``benchmarks/results/worlds.md``). The set is every vertex whose lower- or higher-index side is
+such an end x both slot directions x both grasps at the vertex (rotated by pi about the approach
+axis), keeping the chains whose gripper clears the clamp and table at the grasp and along stage 2
+and whose held patch clears the clamp: typically 1 - 2 vertices per rope end, i.e. 8 - 16 chains.
 
 Success: :data:`SETTLE` s after release the rope lies in the slot (``ropes.rope_in_slot``) and it
 still does one second later. A wrong chain (:func:`perturb`) has the stage-2 frames 3 cm to the side.
