@@ -7,7 +7,8 @@ Per task, for each evaluated scene the policy samples ``num_candidates`` chains:
   stage (the keypoint's goal: handle on the stick, rope end in the slot). Translation [mm] =
   distance of the frame origins, rotation [deg] = geodesic angle; the closest chain minimises
   ``t + 0.1 m/rad * angle``. Reported with the *realised* error too: the candidate's object motion
-  ``T_action @ inv(T_affordance)`` applied to the true keypoint (what execution would achieve).
+  ``T_action @ inv(T_affordance)`` applied to the true keypoint (what execution would achieve),
+  and the *keypoint* error: the last stage's predicted ``T_affordance`` to the closest true one.
 - dense tasks (grasp, stable placement): the ratio of valid candidates, valid meaning the chain
   executed in the task world passes its physics success check (grasp: lift and shake; placement:
   on the table within 1 cm, upright within 15 degrees, touching no obstacle, released, moved). The
@@ -47,6 +48,7 @@ from comok.policy.sampler import SamplerConfig
 SPARSE = ("mug_on_rack", "cable_insertion")
 DENSE = ("grasp", "stable_placement")
 ROT_WEIGHT = 0.1  # [m / rad] in the closest-chain distance
+ERROR_KEYS = ("t_mm", "r_deg", "realised_t_mm", "realised_r_deg", "keypoint_t_mm", "keypoint_r_deg")
 
 
 @dataclass(frozen=True)
@@ -75,25 +77,28 @@ def rotation_angle_deg(Ra: NDArray[np.float64], Rb: NDArray[np.float64]) -> NDAr
     return angle
 
 
+def _closest(targets: NDArray[np.float64], T: NDArray[np.float64]) -> tuple[float, float]:
+    """``(t [mm], angle [deg])`` of pose ``T`` to the closest of ``targets (G, 4, 4)``, the closest
+    minimising ``t + ROT_WEIGHT * angle``; ``T`` is one pose ``(4, 4)`` or one per target ``(G, 4, 4)``."""
+    t = np.linalg.norm(targets[:, :3, 3] - T[..., :3, 3], axis=-1)
+    r = rotation_angle_deg(targets[:, :3, :3], np.broadcast_to(T[..., :3, :3], targets[:, :3, :3].shape))
+    g = int(np.argmin(t + ROT_WEIGHT * np.radians(r)))
+    return 1000 * float(t[g]), float(r[g])
+
+
 def closest_errors(candidates: Sequence[ActionChain], truth: Sequence[ActionChain]) -> dict[str, NDArray[np.float64]]:
-    """Per candidate: action and realised errors to the closest ground-truth chain (see module docstring)."""
+    """Per candidate: action, realised and keypoint errors to the closest ground-truth chain (see
+    the module docstring); ``keypoint``: the last stage's ``T_affordance`` against the true ones."""
     goal = np.stack([c.stages[-1].T_action_seq[-1] for c in truth])  # (G, 4, 4)
     aff = np.stack([c.stages[-1].T_affordance for c in truth])
-    out: dict[str, list[float]] = {"t_mm": [], "r_deg": [], "realised_t_mm": [], "realised_r_deg": []}
+    out: dict[str, list[float]] = {k: [] for k in ERROR_KEYS}
     for cand in candidates:
         last = cand.stages[-1]
         T = last.T_action_seq[-1]
-        t = np.linalg.norm(goal[:, :3, 3] - T[:3, 3], axis=-1)
-        r = rotation_angle_deg(goal[:, :3, :3], T[:3, :3][None])
-        g = int(np.argmin(t + ROT_WEIGHT * np.radians(r)))
-        out["t_mm"].append(1000 * t[g])
-        out["r_deg"].append(r[g])
         realised = T @ inverse(last.T_affordance) @ aff  # (G, 4, 4): where each true keypoint goes
-        tr = np.linalg.norm(goal[:, :3, 3] - realised[:, :3, 3], axis=-1)
-        rr = rotation_angle_deg(goal[:, :3, :3], realised[:, :3, :3])
-        h = int(np.argmin(tr + ROT_WEIGHT * np.radians(rr)))
-        out["realised_t_mm"].append(1000 * tr[h])
-        out["realised_r_deg"].append(rr[h])
+        figures = (*_closest(goal, T), *_closest(goal, realised), *_closest(aff, last.T_affordance))
+        for key, value in zip(ERROR_KEYS, figures, strict=True):
+            out[key].append(value)
     return {k: np.asarray(v) for k, v in out.items()}
 
 
@@ -213,8 +218,9 @@ def write_report(out: Path, report: dict[str, Any], plots: dict[str, Any]) -> No
         f"seed {report['seed']}, commit `{report['commit'][:10]}`, config `{json.dumps(report['config'])}`",
         "",
         "| task | scenes | t err median [mm] | t mean | t p90 | rot err median [deg] | rot mean | rot p90 "
-        "| realised t median [mm] | realised rot median [deg] | valid ratio | top-1 success |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "| realised t median [mm] | realised rot median [deg] | keypoint t median [mm] | keypoint rot median [deg] "
+        "| valid ratio | top-1 success |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
 
     def fmt(x: Any, spec: str = ".1f") -> str:
@@ -223,19 +229,21 @@ def write_report(out: Path, report: dict[str, Any], plots: dict[str, Any]) -> No
     for task, r in report["tasks"].items():
         t, rot = r.get("t_mm", {}), r.get("r_deg", {})
         rt, rr = r.get("realised_t_mm", {}), r.get("realised_r_deg", {})
+        kt, kr = r.get("keypoint_t_mm", {}), r.get("keypoint_r_deg", {})
         vr, top = r.get("valid_ratio"), r.get("top1_success")
         lines.append(
             f"| {task} | {r['scenes']} | {fmt(t.get('median'))} | {fmt(t.get('mean'))} | {fmt(t.get('p90'))} "
             f"| {fmt(rot.get('median'))} | {fmt(rot.get('mean'))} | {fmt(rot.get('p90'))} "
-            f"| {fmt(rt.get('median'))} | {fmt(rr.get('median'))} "
+            f"| {fmt(rt.get('median'))} | {fmt(rr.get('median'))} | {fmt(kt.get('median'))} | {fmt(kr.get('median'))} "
             f"| {fmt(None if vr is None else 100 * vr, '.0f')}{'%' if vr is not None else ''} "
             f"| {fmt(None if top is None else 100 * top, '.0f')}{'%' if top is not None else ''} |"
         )
     lines += [
         "",
         "Errors are to the closest ground-truth chain at the last frame of the last stage; realised = the",
-        "candidate's object motion applied to the true keypoint. Valid ratio: executed candidates passing",
-        "the task's physics check. ![errors](errors.png)",
+        "candidate's object motion applied to the true keypoint; keypoint = the last stage's predicted",
+        "T_affordance against the true ones. Valid ratio: executed candidates passing the task's physics",
+        "check. ![errors](errors.png)",
         "",
     ]
     atomic_write_text(out / "actions.md", "\n".join(lines))

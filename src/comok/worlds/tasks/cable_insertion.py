@@ -45,7 +45,8 @@ of held-out clamp 0; with 1/2 it succeeds in all 100 scenes 0 - 99
 (``benchmarks/results/worlds.md``). The set is every vertex whose lower- or higher-index side is
 such an end x both slot directions x both grasps at the vertex (rotated by pi about the approach
 axis), keeping the chains whose gripper clears the clamp and table at the grasp and along stage 2
-and whose held patch clears the clamp: typically 1 - 2 vertices per rope end, i.e. 8 - 16 chains.
+and whose held patch clears the clamp: one vertex per rope end, i.e. 8 chains, in each of the 200
+held-out scenes of ``comok generate --task cable_insertion --split heldout --num 200``.
 
 Success: :data:`SETTLE` s after release the rope lies in the slot (``ropes.rope_in_slot``) and it
 still does one second later. A wrong chain (:func:`perturb`) has the stage-2 frames 3 cm to the side.

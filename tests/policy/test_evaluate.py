@@ -1,0 +1,35 @@
+"""The errors of `comok eval actions`: closest ground-truth chain, realised and keypoint errors."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from comok.action import ActionChain, Stage
+from comok.action.examples import rotation, translation
+from comok.policy.evaluate import ERROR_KEYS, closest_errors
+
+
+def chain(T_aff: np.ndarray, T_goal: np.ndarray) -> ActionChain:
+    grasp = Stage.gripper("grasp the mug", np.stack([translation(0.5, 0.0, 0.2), translation(0.5, 0.0, 0.1)]))
+    return ActionChain((grasp, Stage.held("hang the mug on the rack", "mug", T_aff, T_goal[None])))
+
+
+def test_errors_are_to_the_closest_truth() -> None:
+    aff = translation(0.5, 0.0, 0.05)
+    goal = translation(0.6, 0.2, 0.3)
+    flipped = rotation((0, 0, 1), math.pi)  # the other hanging direction: both keypoint and goal turn
+    truth = [chain(aff, goal), chain(aff @ flipped, goal @ flipped)]
+    # a candidate near the second truth: goal 4 mm off, keypoint 10 deg off about its own z
+    off = rotation((0, 0, 1), math.radians(10))
+    cand = chain(aff @ flipped @ off, goal @ flipped @ translation(0.004, 0.0, 0.0))
+    errors = closest_errors([truth[0], cand], truth)
+    assert set(errors) == set(ERROR_KEYS) and all(len(v) == 2 for v in errors.values())
+    assert all(v[0] == pytest.approx(0.0, abs=1e-6) for v in errors.values())  # a true chain is exact
+    assert errors["t_mm"][1] == pytest.approx(4.0) and errors["r_deg"][1] == pytest.approx(0.0, abs=1e-5)
+    assert errors["keypoint_t_mm"][1] == pytest.approx(0.0, abs=1e-9)
+    assert errors["keypoint_r_deg"][1] == pytest.approx(10.0)
+    # realised: the candidate's motion applied to the true keypoint turns it by -10 deg at the goal
+    assert errors["realised_r_deg"][1] == pytest.approx(10.0)
