@@ -9,6 +9,7 @@ import pytest
 
 from comok.action import load_chains
 from comok.cli.main import main
+from comok.planning.grasp_check import chain_clearance
 from comok.planning.task_planner import SentencePlanner
 from comok.policy.checkpoint import load_default_policy
 from comok.policy.observation import batch_from_cloud, support_mask
@@ -34,13 +35,20 @@ def test_predict_writes_valid_chains(tmp_path: Path, capsys: pytest.CaptureFixtu
     cloud_file = tabletop().save_npz(tmp_path / "scene.npz")
     out = tmp_path / "chains.json"
     args = ["predict", "--cloud", str(cloud_file), "--task", "hang the mug on the rack", "--out", str(out)]
-    assert main([*args, "--candidates", "4", "--steps", "4"]) == 0
+    assert main([*args, "--candidates", "6", "--steps", "4", "--no-grasp-check"]) == 0
     chains = load_chains(out)
-    assert len(chains) == 4 and [s.manipulated for s in chains.candidates[0].stages] == ["gripper", "mug"]
+    assert len(chains) == 6 and [s.manipulated for s in chains.candidates[0].stages] == ["gripper", "mug"]
     assert [s.num_frames for s in chains.candidates[0].stages] == [2, 3]
     scores = [c.score for c in chains.candidates]
     assert scores == sorted(scores, reverse=True)
     assert "mug_on_rack" in capsys.readouterr().out
+    # With the grasp check (the default) the same candidates come ordered by their grasps' clearance.
+    assert main([*args, "--candidates", "6", "--steps", "4"]) == 0
+    checked = load_chains(out).candidates
+    assert sorted(c.score for c in checked) == sorted(scores)
+    clearance = [chain_clearance(c, tabletop().points) for c in checked]
+    assert clearance == sorted(clearance, reverse=True)
+    assert "grasp check:" in capsys.readouterr().out
 
 
 def test_support_is_found_without_labels_and_the_cloud_is_resampled() -> None:

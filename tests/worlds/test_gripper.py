@@ -179,3 +179,24 @@ def test_off_centre_grasp_does_not_spin(tuned: bool, max_deg: float) -> None:
     _, start, end = _grip_box(DOWN, (0.1, 0.025, 0.02), 0.5, _translation(0.05, 0, 0), tuned=tuned)
     assert np.degrees(_angle(start[:3, :3].T @ end[:3, :3])) < max_deg
     assert np.linalg.norm(end[:3, 3] - start[:3, 3]) < 5e-3
+
+
+@pytest.mark.parametrize("opening", [0.0, 0.03, MAX_OPENING])
+def test_hand_boxes_match_the_built_geoms(opening: float) -> None:
+    from comok.worlds.gripper import hand_boxes_tcp
+
+    model, data, h = _gripper_world(np.eye(4))
+    for joint in h.finger_joints:
+        data.joint(joint).qpos[0] = opening / 2
+    mujoco.mj_forward(model, data)
+    centres, halves = hand_boxes_tcp(opening)
+    names = ["g/palm", "g/left_finger_link", h.pad_geoms[0], "g/right_finger_link", h.pad_geoms[1]]
+    T_tcp_w = np.linalg.inv(h.T_base_tcp)  # the base is at the world origin
+    for name, centre, half in zip(names, centres, halves, strict=True):
+        gid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, name)
+        np.testing.assert_allclose(T_tcp_w[:3, :3] @ data.geom_xpos[gid] + T_tcp_w[:3, 3], centre, atol=1e-12)
+        np.testing.assert_allclose(model.geom_size[gid], half, atol=1e-12)
+        np.testing.assert_allclose(data.geom_xmat[gid].reshape(3, 3), np.eye(3), atol=1e-12)
+    # The pads' inner faces are opening / 2 from the TCP.
+    assert centres[2, 1] - halves[2, 1] == pytest.approx(opening / 2)
+    assert centres[4, 1] + halves[4, 1] == pytest.approx(-opening / 2)

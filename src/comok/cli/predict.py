@@ -1,9 +1,12 @@
 """``comok predict``: task sentence + a user's point cloud -> candidate chains (chain JSON) for a
-robot's own planner. Runs the task planner, the region masks (from the cloud's labels) and the policy."""
+robot's own planner. Runs the task planner, the region masks (from the cloud's labels) and the policy,
+then orders the candidates by the point-cloud grasp check (:mod:`comok.planning.grasp_check`; the
+cloud should not hold the robot's own points)."""
 
 from __future__ import annotations
 
 import argparse
+import math
 import time
 from pathlib import Path
 from typing import Any
@@ -20,11 +23,13 @@ def register(sub: Any) -> None:
     p.add_argument("--candidates", type=int, default=32)
     p.add_argument("--steps", type=int, default=8, help="sampler steps (default 8)")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--no-grasp-check", action="store_true", help="keep the policy's order (no point-cloud grasp check)")
     p.set_defaults(run=run)
 
 
 def run(args: argparse.Namespace) -> int:
     from comok.action import CandidateSet, save_chains
+    from comok.planning.grasp_check import rank_by_grasp_check
     from comok.planning.task_planner import SentencePlanner
     from comok.policy.checkpoint import load_default_policy, load_policy
     from comok.policy.grounding_train import default_grounder
@@ -40,11 +45,16 @@ def run(args: argparse.Namespace) -> int:
     t_plan = time.perf_counter()
     sampler = SamplerConfig(num_candidates=args.candidates, steps=args.steps)
     chains = predict_cloud(policy, cloud, plan, sampler, args.seed, grounder)
+    checked = ""
+    if not args.no_grasp_check:
+        chains, clearance = rank_by_grasp_check(chains, cloud.points)
+        checked = f"; grasp check: {sum(c > -math.inf for c in clearance)} clear"
     t_policy = time.perf_counter()
     path = save_chains(Path(args.out), CandidateSet(tuple(chains), task=args.task))
     print(
         f"{plan.task} ({plan.similarity:.2f}): {len(plan.stages)} stage(s) "
-        f"{' -> '.join(s.text for s in plan.stages)}; {len(chains)} candidates, best score {chains[0].score:.3g}"
+        f"{' -> '.join(s.text for s in plan.stages)}; {len(chains)} candidates{checked}, "
+        f"first's score {chains[0].score:.3g}"
     )
     print(f"wrote {path}  (load + plan {t_plan - start:.2f} s, policy {t_policy - t_plan:.2f} s)")
     return 0

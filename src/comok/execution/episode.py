@@ -46,6 +46,8 @@ class EpisodeConfig:
         steps: Sampler steps.
         max_tries: Candidates planned at most (ranked order).
         enough: Stop planning once this many are feasible; the shortest joint path among them wins.
+        grasp_check: Policy candidates whose grasps fail the point-cloud grasp check
+            (:mod:`comok.planning.grasp_check`) are planned after the others.
         regions: Where the stage regions come from: ``"labels"`` (the simulator's instance labels)
             or ``"grounding"`` (the learned grounding model on a cloud stripped of object labels,
             as a real sensor gives it; the robot's own points are still removed first).
@@ -58,6 +60,7 @@ class EpisodeConfig:
     steps: int = 8
     max_tries: int = 16
     enough: int = 3
+    grasp_check: bool = True
     regions: str = "labels"
     motion: MotionConfig = field(default_factory=MotionConfig)
 
@@ -132,6 +135,7 @@ def run_episode(
     from comok.execution.arm_executor import ArmExecutor
     from comok.planning.arm import ArmScene
     from comok.planning.chain_motion import select_plan
+    from comok.planning.grasp_check import rank_by_grasp_check
     from comok.planning.ik import IKSolver
     from comok.worlds.recording import Recorder
     from comok.worlds.tasks import sample_scene, task_module
@@ -153,6 +157,9 @@ def run_episode(
     result = EpisodeResult(task, seed, "no_path", "", timings, chains, cloud=cloud)
 
     t = time.perf_counter()
+    if cloud is not None and cfg.grasp_check:
+        chains, _ = rank_by_grasp_check(chains, without_robot(cloud).points)
+        result.candidates = chains
     arm = ArmScene(scene.world, robot, scene.gripper)
     ik = IKSolver(robot, arm.T_w_base)
     selection = select_plan(arm, ik, chains, arm.current_joints(), cfg.motion, cfg.max_tries, cfg.enough)
@@ -219,12 +226,16 @@ def _expert_candidates(task: str, seed: int, split: str) -> list[ActionChain]:
     return [chains[i] for i in order]
 
 
+def without_robot(cloud: Any) -> Any:
+    """The cloud without the robot's own points (instances ``gripper*`` and the arm's ``base``)."""
+    robot = [i for i, n in enumerate(cloud.names) if n.startswith("gripper") or n == "base"]
+    return cloud.select(~np.isin(cloud.instance, robot))
+
+
 def unlabelled(cloud: Any) -> Any:
-    """The cloud as a plain depth sensor gives it: the robot's own points (``gripper*`` and the
-    arm) removed, then no instance labels at all."""
+    """The cloud as a plain depth sensor gives it: the robot's own points removed, then no
+    instance labels at all."""
     from comok.sensors import UNLABELLED, PointCloud
 
-    robot = [i for i, n in enumerate(cloud.names) if n.startswith("gripper") or n == "base"]
-    keep = ~np.isin(cloud.instance, robot)
-    kept = cloud.select(keep)
+    kept = without_robot(cloud)
     return PointCloud(kept.points, np.full(len(kept), UNLABELLED, np.int32), (), kept.rgb)

@@ -59,6 +59,18 @@ PAD_CENTRE_Z = 0.045
 """Height [m] of the pad centres above the finger origin."""
 TCP_Z = PALM_Z + PAD_CENTRE_Z
 """Offset [m] of the TCP along +z from the gripper base: the centre between the pads."""
+PAD_HALF = (0.011, 0.004, 0.0125)
+"""Half extents [m] of a fingertip pad box (x, y, z)."""
+PAD_Y = 0.004
+"""Offset [m] of a pad centre from its finger origin along the finger's closing side (the pads touch when closed)."""
+LINK_HALF = (0.011, 0.005, 0.03)
+"""Half extents [m] of a finger link box."""
+LINK_POS = (0.013, 0.03)
+"""Offset [m] of a finger link centre from its finger origin: (outwards along y, along z)."""
+PALM_HALF = (0.03, 0.058, 0.022)
+"""Half extents [m] of the palm box."""
+PALM_CENTRE_Z = 0.038
+"""Height [m] of the palm box centre above the mounting face."""
 T_BASE_TCP = readonly_f64([[1.0, 0, 0, 0], [0, 1.0, 0, 0], [0, 0, 1.0, TCP_Z], [0, 0, 0, 1.0]])
 """Shape ``(4, 4)``, read-only: the TCP in the gripper base frame (no rotation, ``TCP_Z`` along +z)."""
 
@@ -115,13 +127,13 @@ def _add_finger(base: Any, prefix: str, side: str, sign: float) -> tuple[str, st
     )
     grey = [0.25, 0.25, 0.28, 1.0]
     link = _add_box(
-        finger, f"{prefix}{side}_finger_link", (0.011, 0.005, 0.03), (0.0, sign * 0.013, 0.03), mass=0.08, rgba=grey
+        finger, f"{prefix}{side}_finger_link", LINK_HALF, (0.0, sign * LINK_POS[0], LINK_POS[1]), mass=0.08, rgba=grey
     )
     pad = _add_box(
         finger,
         f"{prefix}{side}_pad",
-        (0.011, 0.004, 0.0125),
-        (0.0, sign * 0.004, PAD_CENTRE_Z),
+        PAD_HALF,
+        (0.0, sign * PAD_Y, PAD_CENTRE_Z),
         mass=0.02,
         friction=list(PAD_FRICTION),
         condim=4,
@@ -160,7 +172,7 @@ def add_parallel_gripper(parent_body: Any, prefix: str, spec: Any, T_parent_base
         group=ROBOT_GROUP,
         rgba=dark,
     )
-    geoms.append(_add_box(base, f"{prefix}palm", (0.03, 0.058, 0.022), (0.0, 0.0, 0.038), mass=0.5, rgba=light))
+    geoms.append(_add_box(base, f"{prefix}palm", PALM_HALF, (0.0, 0.0, PALM_CENTRE_Z), mass=0.5, rgba=light))
     geoms.append(
         _add_box(base, f"{prefix}camera_housing", (0.015, 0.02, 0.012), (-0.05, 0.0, 0.03), mass=0.05, rgba=dark)
     )
@@ -221,6 +233,19 @@ def gripper_opening(model: Any, data: Any, handles: GripperHandles) -> float:
             )
         total += float(data.qpos[model.jnt_qposadr[jid]])
     return total
+
+
+def hand_boxes_tcp(opening: float) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """The palm, finger links and pads at total ``opening`` [m] as boxes in the TCP frame:
+    centres ``(5, 3)`` and half extents ``(5, 3)`` [m] (palm, left link, left pad, right link, right pad).
+    The pads' inner faces are at ``y = ±opening / 2``."""
+    z_finger = PALM_Z - TCP_Z  # finger origins in the TCP frame
+    centres, halves = [(0.0, 0.0, PALM_CENTRE_Z - TCP_Z)], [PALM_HALF]
+    for sign in (1.0, -1.0):
+        y0 = sign * opening / 2
+        centres += [(0.0, y0 + sign * LINK_POS[0], z_finger + LINK_POS[1]), (0.0, y0 + sign * PAD_Y, 0.0)]
+        halves += [LINK_HALF, PAD_HALF]
+    return np.asarray(centres, np.float64), np.asarray(halves, np.float64)
 
 
 def widest_clear_opening(model: Any, data: Any, handles: GripperHandles, place: Callable[[float], None],
