@@ -88,3 +88,30 @@ def test_tiny_model_overfits_16_scenes_and_samples_their_chains() -> None:
         assert own < 0.5 * sum(others) / len(others), (own, others)
         rot = float(se3.rotation_distance(T[0][:, real], T0[b, real].expand(4, -1, 4, 4)).mean())
         assert rot < 1.2, rot  # a uniform rotation is about 2.2 rad from the target on average
+
+
+def test_affordance_weight_is_a_weighted_mean_over_slots() -> None:
+    """loss(w) = (w A + F) / (w n_A + n_F), A / F the summed squared errors of the keypoint / frame
+    slots: solve A and F from w = 1 and 3, then predict w = 5."""
+    from comok.policy.model import pose_valid
+
+    x, T0 = dataset()
+    schedule = NoiseSchedule(s_min=CFG.s_min)
+    torch.manual_seed(0)
+    model = ComokPolicy(CFG).eval()
+    valid = pose_valid(CFG, x.stage_mask, x.frame_mask, x.is_gripper)
+    is_aff = model.slot_index == 0
+    n_a, n_f = float((valid & is_aff).sum()) * 2 * 6, float((valid & ~is_aff).sum()) * 2 * 6
+    assert n_a > 0 and n_f > 0  # the synthetic scenes have held-object stages
+
+    def loss(w: float) -> float:
+        with torch.no_grad():
+            return float(denoising_loss(model, x, T0, schedule, 2, torch.Generator().manual_seed(7), w)[0])
+
+    l1, l3 = loss(1.0), loss(3.0)
+    # l1 (n_a + n_f) = A + F and l3 (3 n_a + n_f) = 3 A + F
+    A = (l3 * (3 * n_a + n_f) - l1 * (n_a + n_f)) / 2
+    F = l1 * (n_a + n_f) - A
+    assert A > 0 and F > 0
+    assert abs(loss(5.0) - (5 * A + F) / (5 * n_a + n_f)) < 1e-5
+    assert abs(l3 - l1) > 1e-4  # the weight changes the loss

@@ -178,6 +178,9 @@ def test_run_config_from_dict_rejects_unknown_keys() -> None:
     assert RunConfig.from_dict({"train": {"steps": 9}}).train.steps == 9
     with pytest.raises(InvalidInputError, match=r"train\.batch_size"):
         TrainConfig(batch_size=0)
+    with pytest.raises(InvalidInputError, match=r"train\.affordance_weight"):
+        TrainConfig(affordance_weight=0.0)
+    assert RunConfig.from_dict({"train": {"affordance_weight": 3}}).train.affordance_weight == 3
 
 
 def test_lr_factor_warms_up_linearly_then_follows_a_cosine() -> None:
@@ -193,7 +196,8 @@ def test_lr_factor_warms_up_linearly_then_follows_a_cosine() -> None:
     assert lr_factor(0, TrainConfig(steps=5, warmup=0)) == pytest.approx(1.0)  # no warm-up
 
 
-@pytest.mark.parametrize("name", ["default.json", "finetune.json"])
+@pytest.mark.parametrize("name", ["default.json", "finetune.json", "finetune_keypoint.json"])
 def test_configs_in_the_repository_load(name: str) -> None:
     cfg = load_run_config(Path(__file__).parents[2] / "configs" / name)  # validates every section
-    assert cfg.policy.pose_fourier == (name == "finetune.json")  # what docs/policy.md says of them
+    assert cfg.policy.pose_fourier == name.startswith("finetune")  # what docs/policy.md says of them
+    assert (cfg.train.affordance_weight > 1) == (name == "finetune_keypoint.json")

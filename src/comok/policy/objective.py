@@ -3,7 +3,8 @@
 The loss follows :mod:`comok.policy.diffusion`: each scene's target chain (one valid chain of its
 label set, drawn by the loader) is noised ``draws`` times at levels drawn log-uniformly, all pose
 tokens of a chain at the same level; the network's 6-vectors are regressed onto the normalised
-denoising vectors, mean squared error over the real slots only. The scene is encoded once and
+denoising vectors, mean squared error over the real slots only (the keypoint slots of held-object
+stages optionally weighted ``affordance_weight`` times the frame slots). The scene is encoded once and
 shared by its draws, so more draws cost only decoder passes.
 """
 
@@ -51,6 +52,7 @@ def denoising_loss(
     schedule: NoiseSchedule,
     draws: int = 4,
     generator: torch.Generator | None = None,
+    affordance_weight: float = 1.0,
 ) -> tuple[torch.Tensor, dict[str, float]]:
     """Mean squared error of the denoising vectors over real slots; also its translation and
     rotation parts. ``model`` is a :class:`ComokPolicy` (or its DDP wrapper); ``T0 (B, L, 4, 4)``
@@ -63,7 +65,8 @@ def denoising_loss(
     pred = model(inputs, T_s.to(T0.device), s.to(T0.device))
     err = (pred - target.to(T0.device)) ** 2  # (B, draws, L, 6)
     valid = pose_valid(core.cfg, inputs.stage_mask, inputs.frame_mask, inputs.is_gripper)
-    w = valid[:, None, :, None].to(err.dtype).expand_as(err)
+    slot_w = torch.where(core.slot_index == 0, affordance_weight, 1.0).to(err.dtype)  # (L,): slot 0 = T_affordance
+    w = (valid.to(err.dtype) * slot_w)[:, None, :, None].expand_as(err)
     denom = w.sum().clamp(min=1.0)
     loss = (err * w).sum() / denom
     with torch.no_grad():

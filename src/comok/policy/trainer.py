@@ -54,6 +54,8 @@ class TrainConfig:
     ema_decay: EMA of the weights (what is saved as the model); checkpoint_every, log_every: steps.
     workers: DataLoader processes per rank (grouping and augmentation run there).
     task_weights: task -> mixing weight (None: natural proportions). seed: everything random.
+    affordance_weight: loss weight of the held-object stages' keypoint slots (``T_affordance``)
+    relative to the frame slots (1: all slots alike).
     """
 
     steps: int = 20000
@@ -70,6 +72,7 @@ class TrainConfig:
     workers: int = 1
     task_weights: Mapping[str, float] | None = None
     seed: int = 0
+    affordance_weight: float = 1.0
 
     def __post_init__(self) -> None:
         for key in ("steps", "batch_size", "draws", "checkpoint_every", "log_every"):
@@ -81,6 +84,8 @@ class TrainConfig:
         for key in ("lr", "grad_clip"):
             if not (math.isfinite(getattr(self, key)) and getattr(self, key) > 0):
                 raise InvalidInputError(f"train.{key}", f"must be > 0, got {getattr(self, key)!r}")
+        if not (math.isfinite(self.affordance_weight) and self.affordance_weight > 0):
+            raise InvalidInputError("train.affordance_weight", f"must be > 0, got {self.affordance_weight!r}")
         if not 0 <= self.ema_decay < 1:
             raise InvalidInputError("train.ema_decay", f"must be in [0, 1), got {self.ema_decay!r}")
         for t in self.task_weights or {}:
@@ -353,7 +358,7 @@ def train(
             break
         net.train()
         gen = torch.Generator().manual_seed(step_seed(tc.seed, step, rank) + 7)
-        loss, parts = denoising_loss(net, x.to(device), T0.to(device), schedule, tc.draws, gen)
+        loss, parts = denoising_loss(net, x.to(device), T0.to(device), schedule, tc.draws, gen, tc.affordance_weight)
         optimizer.zero_grad(set_to_none=True)
         loss.backward()  # type: ignore[no-untyped-call]
         grad_norm = float(torch.nn.utils.clip_grad_norm_(model.parameters(), tc.grad_clip))
