@@ -2,7 +2,7 @@
 task, each the full loop with the arm (:func:`comok.execution.episode.run_episode`).
 
 Run: ``.venv/bin/python benchmarks/bench_execution.py [--episodes 50] [--source policy|expert]
-[--tasks ...] [--model DIR] [--no-grasp-check]``.
+[--tasks ...] [--model DIR] [--enough K] [--no-grasp-check]``.
 
 Per task: success rate, the failure taxonomy (no candidate planned: ``unreachable`` /
 ``in_collision`` / ``no_path``; executed but the check failed: ``task_failed``) and the median
@@ -122,13 +122,18 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--model", help="model or run folder (default: the shipped model)")
     ap.add_argument("--candidates", type=int, default=32)
     ap.add_argument("--steps", type=int, default=8)
+    ap.add_argument("--enough", type=int, default=EpisodeConfig.enough, help="feasible plans compared (default 3)")
     ap.add_argument("--no-grasp-check", action="store_true", help="plan candidates in the policy's order only")
     ap.add_argument("--fresh", action="store_true", help="ignore the episodes already recorded")
     ap.add_argument("--out", type=Path, default=RESULTS)
     args = ap.parse_args(argv)
 
     cfg = EpisodeConfig(
-        source=args.source, candidates=args.candidates, steps=args.steps, grasp_check=not args.no_grasp_check
+        source=args.source,
+        candidates=args.candidates,
+        steps=args.steps,
+        enough=args.enough,
+        grasp_check=not args.no_grasp_check,
     )
     policy = None
     if args.source == "policy":

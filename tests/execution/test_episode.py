@@ -13,9 +13,10 @@ import pytest
 from comok.action import ActionChain, Stage
 from comok.cli.main import main
 from comok.execution.arm_executor import ArmExecutor
-from comok.execution.episode import OUTCOMES, TIMING_KEYS, EpisodeConfig, run_episode
+from comok.execution.episode import OUTCOMES, TIMING_KEYS, EpisodeConfig, run_episode, without_robot
 from comok.planning.arm import ArmScene
 from comok.planning.chain_motion import select_plan
+from comok.planning.grasp_check import chain_clearance
 from comok.planning.ik import IKSolver
 from comok.worlds.floating import RELEASE_HOLD
 from comok.worlds.tasks import ground_truth, sample_scene, task_module
@@ -78,6 +79,10 @@ def test_policy_episode_reports_an_outcome_and_timings() -> None:
     assert result.outcome in OUTCOMES
     assert len(result.candidates) == 8
     assert result.timings["perception"] > 0 and result.timings["sampling"] > 0
+    # The candidates were planned in the order of their grasps' clearance on the observed cloud.
+    points = without_robot(result.cloud).points
+    clearance = [chain_clearance(c, points) for c in result.candidates]
+    assert clearance == sorted(clearance, reverse=True)
     record = result.to_dict()
     assert json.loads(json.dumps(record))["outcome"] == result.outcome
 

@@ -1,8 +1,8 @@
 """One episode of the full loop in a simulated world, with the arm:
 
-observe (ray-cast point cloud) -> task planner -> policy (candidate chains) -> end-effector targets,
-IK, collision-free paths and candidate selection -> execution by the position-controlled arm ->
-the task's success check.
+observe (ray-cast point cloud) -> task planner -> policy (candidate chains) -> grasp check on the
+cloud -> end-effector targets, IK, collision-free paths and candidate selection -> execution by
+the position-controlled arm -> the task's success check.
 
 ``source="expert"`` replaces the perception and policy steps by the scene's ground-truth label set
 (computed in a floating-gripper twin of the same seeded scene, shuffled by the seed): it measures
@@ -46,8 +46,9 @@ class EpisodeConfig:
         steps: Sampler steps.
         max_tries: Candidates planned at most (ranked order).
         enough: Stop planning once this many are feasible; the shortest joint path among them wins.
-        grasp_check: Policy candidates whose grasps fail the point-cloud grasp check
-            (:mod:`comok.planning.grasp_check`) are planned after the others.
+        grasp_check: Plan the policy's candidates in the order of their grasps' clearance on the
+            observed cloud (:mod:`comok.planning.grasp_check`; its time counts as planning);
+            off: in the policy's order.
         regions: Where the stage regions come from: ``"labels"`` (the simulator's instance labels)
             or ``"grounding"`` (the learned grounding model on a cloud stripped of object labels,
             as a real sensor gives it; the robot's own points are still removed first).
