@@ -59,10 +59,10 @@ class GraspCheckConfig:
             raise InvalidInputError("margins", f"each must be in (-{PAD_HALF[1]}, 0.02] m, got {self.margins!r}")
         if list(self.margins) != sorted(self.margins, reverse=True):
             raise InvalidInputError("margins", f"must be strictest (largest) first, got {self.margins!r}")
-        for name in ("min_points", "max_collisions", "openings"):
+        for name, low in (("min_points", 0), ("max_collisions", 0), ("openings", 1)):
             value = getattr(self, name)
-            if not isinstance(value, int) or value < (1 if name == "openings" else 0):
-                raise InvalidInputError(name, f"must be a non-negative integer, got {value!r}")
+            if not isinstance(value, int) or value < low:
+                raise InvalidInputError(name, f"must be an integer >= {low}, got {value!r}")
         if not 0.0 < self.min_opening <= MAX_OPENING:
             raise InvalidInputError("min_opening", f"must be in (0, {MAX_OPENING}] m, got {self.min_opening!r}")
 
@@ -84,13 +84,29 @@ def check_grasp(
     """Check one grasp: ``points_w (N, 3)`` [m] world-frame cloud without the robot, ``T_w_tcp
     (4, 4)``, the hand's boxes grown by ``margin`` [m]."""
     cfg = cfg or GraspCheckConfig()
+    return _check_near(_near_hand(points_w, T_w_tcp, margin), cfg, margin)
+
+
+def grasp_clearance(points_w: NDArray[np.float64], T_w_tcp: Pose, cfg: GraspCheckConfig | None = None) -> float:
+    """The largest of ``cfg.margins`` [m] at which the grasp at ``T_w_tcp`` is clear, ``-inf`` if none."""
+    cfg = cfg or GraspCheckConfig()
+    near = _near_hand(points_w, T_w_tcp, cfg.margins[0])  # the cloud moved once, for every margin
+    return next((m for m in cfg.margins if _check_near(near, cfg, m).clear), -math.inf)
+
+
+def _near_hand(points_w: NDArray[np.float64], T_w_tcp: Pose, margin: float) -> NDArray[np.float64]:
+    """The points ``(M, 3)`` in the TCP frame that the hand grown by ``margin`` could touch."""
     pts = np.asarray(points_w, np.float64)
     if pts.ndim != 2 or pts.shape[1] != 3:
         raise InvalidInputError("points_w", f"shape {pts.shape}, expected (N, 3)")
     T_tcp_w = inverse(np.asarray(T_w_tcp, np.float64))
     p = pts @ T_tcp_w[:3, :3].T + T_tcp_w[:3, 3]
-    # Only points near the hand can matter: the palm is the widest box (keeps the work ~O(100) points).
-    p = p[np.all(np.abs(p) < 0.12 + margin, axis=1)]
+    # The palm is the widest box (half 0.058 m, centre 0.067 m behind the TCP): 0.12 m bounds every box.
+    near: NDArray[np.float64] = p[np.all(np.abs(p) < 0.12 + margin, axis=1)]
+    return near
+
+
+def _check_near(p: NDArray[np.float64], cfg: GraspCheckConfig, margin: float) -> GraspCheck:
     best: GraspCheck | None = None
     for opening in np.linspace(MAX_OPENING, cfg.min_opening, cfg.openings):
         centres, halves = hand_boxes_tcp(float(opening))
@@ -112,11 +128,7 @@ def chain_grasps(chain: ActionChain) -> list[Pose]:
 def chain_clearance(chain: ActionChain, points_w: NDArray[np.float64], cfg: GraspCheckConfig | None = None) -> float:
     """The largest of ``cfg.margins`` [m] at which every grasp of ``chain`` is clear; ``-inf`` if
     one is not clear even at the smallest, ``inf`` for a chain without grasps."""
-    cfg = cfg or GraspCheckConfig()
-    clearance = math.inf
-    for T in chain_grasps(chain):
-        clearance = min(clearance, next((m for m in cfg.margins if check_grasp(points_w, T, cfg, m).clear), -math.inf))
-    return clearance
+    return min((grasp_clearance(points_w, T, cfg) for T in chain_grasps(chain)), default=math.inf)
 
 
 def rank_by_grasp_check(
