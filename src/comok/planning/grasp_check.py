@@ -43,10 +43,8 @@ class GraspCheckConfig:
     min_points in the closing region; max_collisions: cloud points allowed inside the hand;
     openings: pre-grasp openings tried, from fully open down to min_opening [m].
 
-    The default ladder was chosen on held-out scenes 0..19 of grasp and stable placement with the
-    model shipped before the current one (the first fine-tune, docs of ``comok/policy/default``):
-    the first-ranked candidate held in 75% / 90% of them, against 70% / 85% with the single
-    margin 0 and 50% / 55% without the check."""
+    The default ladder was chosen on held-out scenes 0..19 of grasp and stable placement;
+    ``benchmarks/bench_grasp_check.py`` measures how it sorts the policy's candidates."""
 
     margins: tuple[float, ...] = (0.007, 0.004, 0.002, 0.0)
     min_points: int = 3
