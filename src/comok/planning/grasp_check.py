@@ -22,6 +22,7 @@ are not clear at all last.
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -99,23 +100,43 @@ def _near_hand(points_w: NDArray[np.float64], T_w_tcp: Pose, margin: float) -> N
         raise InvalidInputError("points_w", f"shape {pts.shape}, expected (N, 3)")
     T_tcp_w = inverse(np.asarray(T_w_tcp, np.float64))
     p = pts @ T_tcp_w[:3, :3].T + T_tcp_w[:3, 3]
-    # The palm is the widest box (half 0.058 m, centre 0.067 m behind the TCP): 0.12 m bounds every box.
-    near: NDArray[np.float64] = p[np.all(np.abs(p) < 0.12 + margin, axis=1)]
+    low, high = _hand_bounds()
+    near: NDArray[np.float64] = p[np.all((p > low - margin) & (p < high + margin), axis=1)]
     return near
 
 
+@functools.lru_cache(maxsize=1)
+def _hand_bounds() -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Corners ``(3,)`` [m] of the TCP-frame box that holds the hand at every opening."""
+    boxes = [hand_boxes_tcp(w) for w in (0.0, MAX_OPENING)]
+    low = np.min([c - h for c, h in boxes], axis=(0, 1))
+    high = np.max([c + h for c, h in boxes], axis=(0, 1))
+    return low, high
+
+
+@functools.lru_cache(maxsize=8)
+def _opening_boxes(openings: int, min_opening: float) -> tuple[NDArray[np.float64], ...]:
+    """The tried openings ``(O,)`` [m], widest first, and the hand's box centres and half extents
+    at each ``(O, 5, 3)`` [m] (read-only: shared by every call)."""
+    widths = np.linspace(MAX_OPENING, min_opening, openings)
+    boxes = [hand_boxes_tcp(float(w)) for w in widths]
+    out = (widths, np.stack([c for c, _ in boxes]), np.stack([h for _, h in boxes]))
+    for array in out:
+        array.flags.writeable = False
+    return out
+
+
 def _check_near(p: NDArray[np.float64], cfg: GraspCheckConfig, margin: float) -> GraspCheck:
-    best: GraspCheck | None = None
-    for opening in np.linspace(MAX_OPENING, cfg.min_opening, cfg.openings):
-        centres, halves = hand_boxes_tcp(float(opening))
-        inside = np.all(np.abs(p[:, None, :] - centres) < halves + margin, axis=2).any(axis=1)
-        region = (np.abs(p[:, 0]) <= PAD_HALF[0]) & (np.abs(p[:, 1]) < opening / 2) & (np.abs(p[:, 2]) <= PAD_HALF[2])
-        result = GraspCheck(False, float(opening), int(inside.sum()), int(region.sum()))
-        if result.colliding <= cfg.max_collisions and result.between >= cfg.min_points:
-            return GraspCheck(True, result.opening, result.colliding, result.between)
-        best = best or result
-    assert best is not None
-    return best
+    """The check on points ``p (M, 3)`` in the TCP frame: the widest opening that is clear, else
+    the figures at the widest opening. All openings are tested in one broadcast."""
+    widths, centres, halves = _opening_boxes(cfg.openings, cfg.min_opening)
+    inside = np.all(np.abs(p[:, None, None, :] - centres) < halves + margin, axis=-1).any(axis=-1)  # (M, O)
+    colliding = inside.sum(axis=0)
+    slab = (np.abs(p[:, 0]) <= PAD_HALF[0]) & (np.abs(p[:, 2]) <= PAD_HALF[2])  # the pads' sweep, any opening
+    between = (slab[:, None] & (np.abs(p[:, 1])[:, None] < widths / 2)).sum(axis=0)  # (O,)
+    clear = (colliding <= cfg.max_collisions) & (between >= cfg.min_points)
+    k = int(np.argmax(clear))  # the first (widest) clear opening; 0 when none is clear
+    return GraspCheck(bool(clear[k]), float(widths[k]), int(colliding[k]), int(between[k]))
 
 
 def chain_grasps(chain: ActionChain) -> list[Pose]:
