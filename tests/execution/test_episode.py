@@ -31,6 +31,8 @@ def test_expert_episode_with_the_arm_succeeds_within_a_minute() -> None:
     assert time.perf_counter() - start < 60
     assert result.chosen is not None and result.sim_seconds > 1.0
     assert set(result.timings) == set(TIMING_KEYS) and result.timings["execution"] > 0
+    # The mug was in the hand after the lift and at the release.
+    assert [(h.when, h.held) for h in result.holds] == [("after lift", True), ("before release", True)]
 
 
 def test_far_candidates_fail_as_unreachable_and_the_feasible_one_is_chosen() -> None:
@@ -72,6 +74,29 @@ def test_a_held_stage_ends_in_a_release_that_first_holds_still() -> None:
             expected = settle + (RELEASE_HOLD if segment.kind == "release" else 0.0)
             assert waited == pytest.approx(expected, abs=2 * scene.world.model.opt.timestep)
     assert task_module("mug_on_rack").check_success(scene, executor).success
+
+
+def test_a_grasp_that_closes_on_air_is_found_empty_after_the_lift() -> None:
+    up = np.eye(4)
+    up[2, 3] = 0.08  # every grasp 8 cm higher: the fingers close above the mug
+    chains = [
+        ActionChain((Stage.gripper(c.stages[0].task, up @ c.stages[0].T_action_seq), *c.stages[1:]))
+        for c in ground_truth(sample_scene("mug_on_rack", 0))[:4]
+    ]
+    scene = sample_scene("mug_on_rack", 0, arm=True)
+    assert scene.world.robot is not None and scene.gripper is not None
+    arm = ArmScene(scene.world, scene.world.robot, scene.gripper)
+    ik = IKSolver(scene.world.robot, arm.T_w_base)
+    plan = select_plan(arm, ik, chains, arm.current_joints()).plan
+    assert plan is not None
+    executor = ArmExecutor(arm, ik, on_grip=scene.info.get("on_grip"))
+    executor.execute(plan)
+    assert [(h.stage, h.name, h.when, h.held) for h in executor.holds] == [
+        (1, "mug", "after lift", False),
+        (1, "mug", "before release", False),
+    ]
+    assert executor.lost is executor.holds[0] and "after lift" in executor.lost.describe()
+    assert not task_module("mug_on_rack").check_success(scene, executor).success
 
 
 def test_policy_episode_reports_an_outcome_and_timings() -> None:

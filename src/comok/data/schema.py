@@ -24,9 +24,10 @@ from comok.action import GRIPPER, ActionChain, Stage
 from comok.errors import InvalidInputError
 from comok.tasks import TASK_NAMES, check_task_name
 
-GENERATOR_VERSION = "comok.data/4"
+GENERATOR_VERSION = "comok.data/5"
 """Written into every sample; bump it when generation changes what a seed produces. 3: the
-cable-insertion keypoint's x points to the inserted end; 4: cable free ends reach 3/4 of the slot."""
+cable-insertion keypoint's x points to the inserted end; 4: cable free ends reach 3/4 of the slot;
+5: the cameras see at 320 x 240 instead of 160 x 120 (four times the object points)."""
 SPLITS: tuple[str, ...] = ("train", "heldout")
 NO_INSTANCE = -1
 """Instance id of ``"gripper"`` (not a point-cloud instance), of a missing ``o_env`` and of unlabelled points."""

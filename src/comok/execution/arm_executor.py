@@ -5,6 +5,12 @@ at ``velocity``, straight moves at ``cartesian_velocity``) and streamed as joint
 one per physics step; after each path the arm is given up to :data:`SETTLE_MAX` [s] to come to rest
 on the last target. Gripper segments close or open the fingers (with the scene's ``on_grip``
 callback, e.g. the rope grasp).
+
+While a rigid object is held, the executor checks twice that it is still in the hand (touching
+the gripper's geoms): right after the lift that follows the grasp, and just before the release.
+The checks (:class:`HoldCheck`, in ``holds``) tell a grasp that slipped from a task that failed
+with the object delivered. A rope is held by the scene's ``on_grip`` attachment, not by contact,
+and is not checked.
 """
 
 from __future__ import annotations
@@ -32,6 +38,20 @@ SETTLE_MAX = 0.5  # [s]
 SETTLE_TOL = 2e-3  # [rad]
 
 
+@dataclass(frozen=True)
+class HoldCheck:
+    """Whether the object of ``stage`` (0-based) touched the hand ``when`` (``"after lift"`` or
+    ``"before release"``)."""
+
+    stage: int
+    name: str
+    when: str
+    held: bool
+
+    def describe(self) -> str:
+        return f"the {self.name} was not in the hand {self.when} (stage {self.stage + 1})"
+
+
 @dataclass
 class ArmExecutor:
     """Runs plans with the arm of ``arm.world``; ``sim_seconds`` accumulates simulated time.
@@ -46,6 +66,7 @@ class ArmExecutor:
     config: MotionConfig = field(default_factory=MotionConfig)
     on_grip: Callable[[bool], None] | None = None
     sim_seconds: float = 0.0
+    holds: list[HoldCheck] = field(default_factory=list)
 
     def __post_init__(self) -> None:
         mujoco = require_mujoco()
@@ -109,6 +130,25 @@ class ArmExecutor:
     def execute(self, plan: ChainPlan) -> float:
         """Run every segment of ``plan``; returns the wall time [s]."""
         start = time.perf_counter()
+        previous = None
         for segment in plan.segments:
+            if segment.kind == "release":
+                self._check_hold(plan, segment.stage, "before release")
             self.run_segment(segment)
+            if previous is not None and previous.kind == "close":  # the lift after a grasp
+                self._check_hold(plan, segment.stage + 1, "after lift")
+            previous = segment
         return time.perf_counter() - start
+
+    @property
+    def lost(self) -> HoldCheck | None:
+        """The first hold check that found the hand empty, if any."""
+        return next((h for h in self.holds if not h.held), None)
+
+    def _check_hold(self, plan: ChainPlan, stage: int, when: str) -> None:
+        stages = plan.chain.stages
+        if stage >= len(stages) or stages[stage].is_gripper or stages[stage].deformable:
+            return
+        name = stages[stage].manipulated
+        held = bool(self.world.contacts(name, self.handles.base_body))
+        self.holds.append(HoldCheck(stage, name, when, held))

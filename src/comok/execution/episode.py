@@ -11,7 +11,9 @@ the motion and execution layers alone.
 Outcomes (the failure taxonomy of the execution benchmark): ``success``; ``perception_failed``
 (the planner or the observation could not give the policy its input); ``unreachable``,
 ``in_collision``, ``no_path`` (no candidate could be planned; the most common reason among the
-tried candidates); ``task_failed`` (executed, but the success check failed).
+tried candidates); ``grasp_slip`` (executed and failed, and a held object had left the hand
+after the lift or before the release: :class:`~comok.execution.arm_executor.HoldCheck`);
+``task_failed`` (executed, the objects stayed in the hand, but the success check failed).
 """
 
 from __future__ import annotations
@@ -31,7 +33,7 @@ from comok.planning.motion import MotionConfig
 
 SOURCES = ("policy", "expert")
 REGION_SOURCES = ("labels", "grounding")
-OUTCOMES = ("success", "perception_failed", *MOTION_FAILURES, "task_failed")
+OUTCOMES = ("success", "perception_failed", *MOTION_FAILURES, "grasp_slip", "task_failed")
 TIMING_KEYS = ("perception", "sampling", "ik", "planning", "execution")
 
 
@@ -96,6 +98,7 @@ class EpisodeResult:
     sim_seconds: float = 0.0
     figures: dict[str, float] = field(default_factory=dict)
     failures: dict[str, int] = field(default_factory=dict)
+    holds: list[Any] = field(default_factory=list)  # HoldCheck per check while executing
     cloud: Any = None  # the observed PointCloud (policy source)
 
     @property
@@ -119,6 +122,7 @@ class EpisodeResult:
             "sim_seconds": self.sim_seconds,
             "figures": self.figures,
             "failures": self.failures,
+            "holds": [{"stage": h.stage, "when": h.when, "held": h.held} for h in self.holds],
         }
 
 
@@ -183,10 +187,14 @@ def run_episode(
             check = task_module(task).check_success(scene, executor)
             result.outcome = "success" if check.success else "task_failed"
             result.reason, result.figures = check.reason, dict(check.figures)
+            lost = executor.lost
+            if lost is not None and not check.success:
+                result.outcome, result.reason = "grasp_slip", f"{lost.describe()}; {check.reason}"
         except MotionError as err:  # a move inside the success check (lift and shake) was not possible
             result.outcome, result.reason = "task_failed", f"success check could not move the hand: {err}"
     timings["execution"] = time.perf_counter() - t
     result.sim_seconds = executor.sim_seconds
+    result.holds = list(executor.holds)
     if recorder is not None and render is not None:
         recorder.save(render)
     return result

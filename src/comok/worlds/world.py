@@ -262,8 +262,11 @@ WORKSPACE = ((0.10, 0.95), (-0.50, 0.50), (-0.02, 0.80))
 """Axis-aligned crop box [m] of observations: the table area in front of the robot."""
 
 
-def default_cameras(width: int = 160, height: int = 120) -> list[Camera]:
-    """Three fixed cameras over the workspace (front-left, front-right, front-top), 45 degree field of view."""
+def default_cameras(width: int = 320, height: int = 240) -> list[Camera]:
+    """Three fixed cameras over the workspace (front-left, front-right, front-top), 45 degree field of view.
+
+    At 320 x 240 a cable-insertion clamp shows about 600 points and its rope about 900 (at 160 x 120:
+    150 and 220, too few to see the slot's direction); ray casting the three takes about 0.16 s."""
     target = (0.52, 0.0, 0.10)
     return [
         Camera.look_at((1.10, 0.50, 0.60), target, width, height, 45.0),
