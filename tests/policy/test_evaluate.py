@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -33,3 +34,34 @@ def test_errors_are_to_the_closest_truth() -> None:
     assert errors["keypoint_r_deg"][1] == pytest.approx(10.0)
     # realised: the candidate's motion applied to the true keypoint turns it by -10 deg at the goal
     assert errors["realised_r_deg"][1] == pytest.approx(10.0)
+
+
+def test_observed_points_leave_out_the_robot() -> None:
+    from comok.data.schema import SampleRecord
+    from comok.policy.evaluate import observed_points
+
+    points = np.arange(12.0).reshape(4, 3)
+    record = SampleRecord.__new__(SampleRecord)
+    object.__setattr__(record, "points", points)
+    object.__setattr__(record, "instance", np.array([0, 1, 2, -1]))
+    object.__setattr__(record, "names", ("mug", "gripper/base", "table"))
+    assert np.array_equal(observed_points(record), points[[0, 2, 3]])
+
+
+@pytest.mark.slow
+def test_dense_task_valid_ratios_in_both_orders(tmp_path: Path) -> None:
+    """The shipped model on one generated held-out grasp scene: both valid ratios are reported."""
+    from comok.cli.main import main
+    from comok.policy.checkpoint import load_default_policy
+    from comok.policy.evaluate import EvalConfig, evaluate_actions
+
+    data = tmp_path / "data"
+    assert main(["generate", "--task", "grasp", "--split", "heldout", "--num", "1", "--out", str(data),
+                 "--workers", "1", "--no-progress"]) == 0  # fmt: skip
+    cfg = EvalConfig(scenes=1, candidates=8, check=3, steps=4)
+    report = evaluate_actions(load_default_policy(), data, tmp_path / "eval", cfg, progress=False)
+    task = report["tasks"]["grasp"]
+    assert task["checked"] == 3
+    for key in ("valid_ratio", "valid_ratio_grasp_checked", "top1_success", "top1_success_grasp_checked"):
+        assert task[key] in (0.0, 1 / 3, 2 / 3, 1.0), (key, task[key])
+    assert "valid, grasp-checked order" in (tmp_path / "eval" / "actions.md").read_text()

@@ -42,6 +42,9 @@ def register(sub: Any) -> None:
     a.add_argument("--steps", type=int, default=8, help="sampler steps (default 8)")
     a.add_argument("--seed", type=int, default=0)
     a.add_argument("--no-execute", action="store_true", help="do not execute top candidates of sparse tasks")
+    a.add_argument(
+        "--no-grasp-check", action="store_true", help="dense tasks: skip the valid ratio in grasp-checked order"
+    )
     a.add_argument("--out", metavar="DIR", help="report folder (default RUN/eval-<split>)")
     a.add_argument("--no-progress", action="store_true")
     a.set_defaults(run=run_eval)
@@ -98,6 +101,7 @@ def run_eval(args: argparse.Namespace) -> int:
         steps=args.steps,
         seed=args.seed,
         execute_sparse=not args.no_execute,
+        grasp_check=not args.no_grasp_check,
     )
     out = Path(args.out) if args.out else Path(args.checkpoint) / f"eval-{args.split}"
     report = evaluate_actions(policy, args.data, out, cfg, args.split, args.tasks, progress=not args.no_progress)

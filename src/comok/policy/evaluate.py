@@ -12,7 +12,10 @@ Per task, for each evaluated scene the policy samples ``num_candidates`` chains:
 - dense tasks (grasp, stable placement): the ratio of valid candidates, valid meaning the chain
   executed in the task world passes its physics success check (grasp: lift and shake; placement:
   on the table within 1 cm, upright within 15 degrees, touching no obstacle, released, moved). The
-  top-ranked candidate and the next ``check - 1`` in sampling order are executed.
+  top-ranked candidate and the next ``check - 1`` in rank order are executed. With
+  ``grasp_check`` the table also gives the valid ratio of the first ``check`` candidates in the
+  order ``comok predict`` writes them: by the clearance of their grasps on the observed cloud
+  (:func:`comok.planning.grasp_check.rank_by_grasp_check`, the robot's own points left out).
 - mug on rack / cable insertion / pour also get the executed success of the top-ranked candidate
   when ``execute_sparse`` is set.
 
@@ -41,6 +44,7 @@ from comok.data.schema import SampleRecord
 from comok.errors import InvalidInputError
 from comok.fileio import atomic_write_text
 from comok.geometry.numpy_api import inverse
+from comok.planning.grasp_check import rank_by_grasp_check
 from comok.policy.checkpoint import LoadedPolicy
 from comok.policy.predict import predict_batch
 from comok.policy.sampler import SamplerConfig
@@ -55,7 +59,7 @@ ERROR_KEYS = ("t_mm", "r_deg", "realised_t_mm", "realised_r_deg", "keypoint_t_mm
 class EvalConfig:
     """Attributes: scenes per task; candidates per scene; check: candidates executed per scene
     (dense tasks); steps: sampler steps; seed; execute_sparse: also execute the top candidate of
-    the sparse tasks and pour."""
+    the sparse tasks and pour; grasp_check: also the valid ratio in grasp-checked order (dense tasks)."""
 
     scenes: int = 20
     candidates: int = 32
@@ -63,6 +67,7 @@ class EvalConfig:
     steps: int = 8
     seed: int = 0
     execute_sparse: bool = True
+    grasp_check: bool = True
 
     def __post_init__(self) -> None:
         for key in ("scenes", "candidates", "check", "steps"):
@@ -110,6 +115,20 @@ def summary(values: NDArray[np.float64]) -> dict[str, float]:
         "median": float(np.median(values)),
         "p90": float(np.percentile(values, 90)),
     }
+
+
+def executed_once(outcome: dict[int, bool], record: SampleRecord, chain: ActionChain) -> bool:
+    """:func:`execute`, remembered in ``outcome`` by the chain's identity."""
+    if id(chain) not in outcome:
+        outcome[id(chain)] = execute(record, chain)
+    return outcome[id(chain)]
+
+
+def observed_points(record: SampleRecord) -> NDArray[np.float64]:
+    """The record's cloud without the robot's own points (instances ``gripper*``). ``(N, 3)`` [m]."""
+    robot = [i for i, n in enumerate(record.names) if n.startswith("gripper")]
+    points: NDArray[np.float64] = np.asarray(record.points, np.float64)[~np.isin(record.instance, robot)]
+    return points
 
 
 def execute(record: SampleRecord, chain: ActionChain) -> bool:
@@ -169,6 +188,7 @@ def evaluate_task(
 
     errors: dict[str, list[float]] = {}
     valid, checked, top_ok, executed = 0, 0, 0, 0
+    valid_gc, top_gc = 0, 0
     for k, i in enumerate(tqdm(indices, desc=f"eval {task}", disable=not progress)):
         record = dataset.record(i)
         batch = collate([dataset[i]])
@@ -180,10 +200,14 @@ def evaluate_task(
             for key, v in closest_errors(chains, record.chains).items():
                 errors.setdefault(key, []).extend(v.tolist())
         if task in DENSE:
-            picks = chains[:1] + chains[1:][: cfg.check - 1]  # the top-ranked + the next in rank order
-            ok = [execute(record, c) for c in picks]
+            outcome: dict[int, bool] = {}  # id(chain) -> valid, so a chain in both orders runs once
+            ok = [executed_once(outcome, record, c) for c in chains[: cfg.check]]  # the top in rank order
             valid, checked, top_ok = valid + sum(ok), checked + len(ok), top_ok + int(ok[0])
             executed += 1
+            if cfg.grasp_check:
+                ordered, _ = rank_by_grasp_check(chains, observed_points(record))
+                ok = [executed_once(outcome, record, c) for c in ordered[: cfg.check]]
+                valid_gc, top_gc = valid_gc + sum(ok), top_gc + int(ok[0])
         elif cfg.execute_sparse:
             top_ok, executed = top_ok + int(execute(record, chains[0])), executed + 1
     result: dict[str, Any] = {"scenes": len(indices), "candidates": cfg.candidates}
@@ -193,6 +217,9 @@ def evaluate_task(
     if task in DENSE:
         result["valid_ratio"] = valid / max(checked, 1)
         result["checked"] = checked
+        if cfg.grasp_check:
+            result["valid_ratio_grasp_checked"] = valid_gc / max(checked, 1)
+            result["top1_success_grasp_checked"] = top_gc / max(executed, 1)
     if executed:
         result["top1_success"] = top_ok / executed
     return result
@@ -219,31 +246,35 @@ def write_report(out: Path, report: dict[str, Any], plots: dict[str, Any]) -> No
         "",
         "| task | scenes | t err median [mm] | t mean | t p90 | rot err median [deg] | rot mean | rot p90 "
         "| realised t median [mm] | realised rot median [deg] | keypoint t median [mm] | keypoint rot median [deg] "
-        "| valid ratio | top-1 success |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "| valid ratio | valid, grasp-checked order | top-1 success |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
 
     def fmt(x: Any, spec: str = ".1f") -> str:
         return "-" if x is None or (isinstance(x, float) and math.isnan(x)) else format(x, spec)
 
+    def pct(x: float | None) -> str:
+        return "-" if x is None else f"{100 * x:.0f}%"
+
     for task, r in report["tasks"].items():
         t, rot = r.get("t_mm", {}), r.get("r_deg", {})
         rt, rr = r.get("realised_t_mm", {}), r.get("realised_r_deg", {})
         kt, kr = r.get("keypoint_t_mm", {}), r.get("keypoint_r_deg", {})
-        vr, top = r.get("valid_ratio"), r.get("top1_success")
+        vr, top, vg = r.get("valid_ratio"), r.get("top1_success"), r.get("valid_ratio_grasp_checked")
         lines.append(
             f"| {task} | {r['scenes']} | {fmt(t.get('median'))} | {fmt(t.get('mean'))} | {fmt(t.get('p90'))} "
             f"| {fmt(rot.get('median'))} | {fmt(rot.get('mean'))} | {fmt(rot.get('p90'))} "
             f"| {fmt(rt.get('median'))} | {fmt(rr.get('median'))} | {fmt(kt.get('median'))} | {fmt(kr.get('median'))} "
-            f"| {fmt(None if vr is None else 100 * vr, '.0f')}{'%' if vr is not None else ''} "
-            f"| {fmt(None if top is None else 100 * top, '.0f')}{'%' if top is not None else ''} |"
+            f"| {pct(vr)} | {pct(vg)} "
+            f"| {pct(top)} |"
         )
     lines += [
         "",
         "Errors are to the closest ground-truth chain at the last frame of the last stage; realised = the",
         "candidate's object motion applied to the true keypoint; keypoint = the last stage's predicted",
         "T_affordance against the true ones. Valid ratio: executed candidates passing the task's physics",
-        "check. ![errors](errors.png)",
+        "check, the first in the policy's rank order; grasp-checked order: the first in the order of",
+        "their grasps' clearance on the cloud, as `comok predict` writes them. ![errors](errors.png)",
         "",
     ]
     atomic_write_text(out / "actions.md", "\n".join(lines))
