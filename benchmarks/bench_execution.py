@@ -27,6 +27,7 @@ from tqdm import tqdm
 
 from comok.execution.episode import OUTCOMES, TIMING_KEYS, EpisodeConfig, run_episode
 from comok.fileio import atomic_write_text
+from comok.policy.sampler import SamplerConfig
 from comok.tasks import TASK_NAMES
 
 RESULTS = Path(__file__).parent / "results"
@@ -168,6 +169,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         "config": {
             "candidates": cfg.candidates,
             "steps": cfg.steps,
+            "eta": SamplerConfig.eta,
             "max_tries": cfg.max_tries,
             "enough": cfg.enough,
             "grasp_check": cfg.grasp_check,

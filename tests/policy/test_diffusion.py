@@ -63,7 +63,7 @@ def test_exact_denoiser_of_one_pose_converges_onto_it() -> None:
     def exact(T: torch.Tensor, s: torch.Tensor) -> torch.Tensor:
         return normalise(tangent_between(T, target.expand_as(T)), s, SCHEDULE)
 
-    for eta in (0.0, 0.5):
+    for eta in (0.0, 0.5, 1.0):
         out = sample(exact, (32,), SCHEDULE, steps=8, eta=eta, generator=torch.Generator().manual_seed(2))
         assert float(se3.translation_distance(out, target).max()) < 1e-5
         assert float(se3.rotation_distance(out, target).max()) < 1e-4

@@ -58,13 +58,14 @@ ERROR_KEYS = ("t_mm", "r_deg", "realised_t_mm", "realised_r_deg", "keypoint_t_mm
 @dataclass(frozen=True)
 class EvalConfig:
     """Attributes: scenes per task; candidates per scene; check: candidates executed per scene
-    (dense tasks); steps: sampler steps; seed; execute_sparse: also execute the top candidate of
+    (dense tasks); steps: sampler steps; eta: the sampler's fresh-noise share; seed; execute_sparse: also execute the top candidate of
     the sparse tasks and pour; grasp_check: also the valid ratio in grasp-checked order (dense tasks)."""
 
     scenes: int = 20
     candidates: int = 32
     check: int = 8
     steps: int = 8
+    eta: float = SamplerConfig.eta
     seed: int = 0
     execute_sparse: bool = True
     grasp_check: bool = True
@@ -155,7 +156,7 @@ def evaluate_actions(
         raise InvalidInputError(str(data), f"no {split} samples with labels", "generate them with `comok generate`")
     present = sorted({dataset.meta(i)["task"] for i in range(len(dataset))})
     wanted = [t for t in (tasks or present) if t in present]
-    sampler = SamplerConfig(num_candidates=cfg.candidates, steps=cfg.steps)
+    sampler = SamplerConfig(num_candidates=cfg.candidates, steps=cfg.steps, eta=cfg.eta)
     results: dict[str, Any] = {}
     plots: dict[str, Any] = {}
     for task in wanted:

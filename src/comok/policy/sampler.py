@@ -25,11 +25,17 @@ from comok.policy.model import ComokPolicy, PolicyInputs, SceneMemory
 @dataclass(frozen=True)
 class SamplerConfig:
     """Attributes: num_candidates per scene; steps of the reverse process (network calls); eta: 0
-    deterministic, up to 1 fresh noise per step; rank_levels: noise levels of the ranking score."""
+    deterministic, up to 1 fresh noise per step; rank_levels: noise levels of the ranking score.
+
+    ``eta = 1`` (every step re-draws all its noise) is the default: at 8 steps the shipped model's
+    mug-on-rack rotation error fell from 7.8 to 5.8 deg and the share of pour candidates tilted past
+    the pouring angle rose from 82% to 98% against ``eta = 0`` (the deterministic path settles
+    between nearby modes, e.g. between two pour yaws, which lowers the tilt); see
+    ``docs/policy.md``."""
 
     num_candidates: int = 32
     steps: int = 8
-    eta: float = 0.0
+    eta: float = 1.0
     rank_levels: tuple[float, ...] = (0.01, 0.03)
 
     def __post_init__(self) -> None:
