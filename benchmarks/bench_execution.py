@@ -2,10 +2,11 @@
 task, each the full loop with the arm (:func:`comok.execution.episode.run_episode`).
 
 Run: ``.venv/bin/python benchmarks/bench_execution.py [--episodes 50] [--source policy|expert]
-[--tasks ...] [--model DIR] [--enough K] [--no-grasp-check]``.
+[--tasks ...] [--model DIR] [--eta E] [--enough K] [--no-grasp-check]``.
 
 Per task: success rate, the failure taxonomy (no candidate planned: ``unreachable`` /
-``in_collision`` / ``no_path``; executed but the check failed: ``task_failed``) and the median
+``in_collision`` / ``no_path``; executed but the check failed: ``grasp_slip`` when a held object
+had left the hand, else ``task_failed``) and the median
 wall time of each step of the loop (perception, sampling, IK, planning, execution). Scenes are
 held-out seeds ``--first-seed`` .. ``+ episodes - 1``. Every finished episode is appended to
 ``benchmarks/results/execution_<source>.jsonl`` at once, and a rerun skips what is there
@@ -27,7 +28,6 @@ from tqdm import tqdm
 
 from comok.execution.episode import OUTCOMES, TIMING_KEYS, EpisodeConfig, run_episode
 from comok.fileio import atomic_write_text
-from comok.policy.sampler import SamplerConfig
 from comok.tasks import TASK_NAMES
 
 RESULTS = Path(__file__).parent / "results"
@@ -123,6 +123,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--model", help="model or run folder (default: the shipped model)")
     ap.add_argument("--candidates", type=int, default=32)
     ap.add_argument("--steps", type=int, default=8)
+    ap.add_argument("--eta", type=float, default=EpisodeConfig.eta, help="sampler: fresh noise per step, 0 .. 1")
     ap.add_argument("--enough", type=int, default=EpisodeConfig.enough, help="feasible plans compared (default 3)")
     ap.add_argument("--no-grasp-check", action="store_true", help="plan candidates in the policy's order only")
     ap.add_argument("--fresh", action="store_true", help="ignore the episodes already recorded")
@@ -133,6 +134,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         source=args.source,
         candidates=args.candidates,
         steps=args.steps,
+        eta=args.eta,
         enough=args.enough,
         grasp_check=not args.no_grasp_check,
     )
@@ -169,7 +171,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         "config": {
             "candidates": cfg.candidates,
             "steps": cfg.steps,
-            "eta": SamplerConfig.eta,
+            "eta": cfg.eta,
             "max_tries": cfg.max_tries,
             "enough": cfg.enough,
             "grasp_check": cfg.grasp_check,

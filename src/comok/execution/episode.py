@@ -46,6 +46,7 @@ class EpisodeConfig:
         source: ``"policy"`` (the shipped or given model) or ``"expert"`` (ground-truth chains).
         candidates: Chains sampled by the policy.
         steps: Sampler steps.
+        eta: The sampler's share of fresh noise per step (:class:`~comok.policy.sampler.SamplerConfig`).
         max_tries: Candidates planned at most (ranked order).
         enough: Stop planning once this many are feasible; the shortest joint path among them wins.
         grasp_check: Plan the policy's candidates in the order of their grasps' clearance on the
@@ -61,6 +62,7 @@ class EpisodeConfig:
     source: str = "policy"
     candidates: int = 32
     steps: int = 8
+    eta: float = 1.0
     max_tries: int = 16
     enough: int = 3
     grasp_check: bool = True
@@ -76,6 +78,8 @@ class EpisodeConfig:
             raise InvalidInputError(
                 "regions", f"unknown {self.regions!r}", f"choose one of {', '.join(REGION_SOURCES)}"
             )
+        if not 0.0 <= self.eta <= 1.0:
+            raise InvalidInputError("eta", f"must be in [0, 1], got {self.eta!r}")
         for name in ("candidates", "steps", "max_tries", "enough"):
             value = getattr(self, name)
             if not isinstance(value, int) or value < 1:
@@ -221,7 +225,7 @@ def _policy_candidates(
     plan = SentencePlanner(texts=policy.texts).plan(sentence, objects=cloud.names)
     t = time.perf_counter()
     timings["perception"] = t - start
-    sampler = SamplerConfig(num_candidates=cfg.candidates, steps=cfg.steps)
+    sampler = SamplerConfig(num_candidates=cfg.candidates, steps=cfg.steps, eta=cfg.eta)
     chains = predict_cloud(policy, cloud, plan, sampler, scene.seed, grounder)
     timings["sampling"] = time.perf_counter() - t
     return chains, cloud

@@ -58,8 +58,9 @@ ERROR_KEYS = ("t_mm", "r_deg", "realised_t_mm", "realised_r_deg", "keypoint_t_mm
 @dataclass(frozen=True)
 class EvalConfig:
     """Attributes: scenes per task; candidates per scene; check: candidates executed per scene
-    (dense tasks); steps: sampler steps; eta: the sampler's fresh-noise share; seed; execute_sparse: also execute the top candidate of
-    the sparse tasks and pour; grasp_check: also the valid ratio in grasp-checked order (dense tasks)."""
+    (dense tasks); steps: sampler steps; eta: the sampler's fresh-noise share; seed;
+    execute_sparse: also execute the top candidate of the sparse tasks and pour; grasp_check: also
+    the valid ratio in grasp-checked order (dense tasks)."""
 
     scenes: int = 20
     candidates: int = 32

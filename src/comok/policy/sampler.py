@@ -27,11 +27,11 @@ class SamplerConfig:
     """Attributes: num_candidates per scene; steps of the reverse process (network calls); eta: 0
     deterministic, up to 1 fresh noise per step; rank_levels: noise levels of the ranking score.
 
-    ``eta = 1`` (every step re-draws all its noise) is the default: at 8 steps the shipped model's
-    mug-on-rack rotation error fell from 7.8 to 5.8 deg and the share of pour candidates tilted past
-    the pouring angle rose from 82% to 98% against ``eta = 0`` (the deterministic path settles
-    between nearby modes, e.g. between two pour yaws, which lowers the tilt); see
-    ``docs/policy.md``."""
+    ``eta = 1`` (every step re-draws all its noise) is the default: at 8 steps it lowers the shipped
+    model's mug-on-rack rotation error from 5.8 to 4.9 deg and raises the share of pour candidates
+    tilted past the pouring angle from 86% to 98% against ``eta = 0``, whose deterministic path
+    settles between nearby modes (between two pour yaws, which lowers the tilt); in 50 held-out pour
+    episodes 80% against 62% succeed (``benchmarks/bench_sampler.py``, ``docs/policy.md``)."""
 
     num_candidates: int = 32
     steps: int = 8
