@@ -2,7 +2,8 @@
 task, each the full loop with the arm (:func:`comok.execution.episode.run_episode`).
 
 Run: ``.venv/bin/python benchmarks/bench_execution.py [--episodes 50] [--source policy|expert]
-[--tasks ...] [--model DIR] [--eta E] [--enough K] [--no-grasp-check]``.
+[--tasks ...] [--model DIR] [--eta E] [--enough K] [--no-grasp-check]
+[--no-place-check]``.
 
 Per task: success rate, the failure taxonomy (no candidate planned: ``unreachable`` /
 ``in_collision`` / ``no_path``; executed but the check failed: ``grasp_slip`` when a held object
@@ -126,6 +127,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--eta", type=float, default=EpisodeConfig.eta, help="sampler: fresh noise per step, 0 .. 1")
     ap.add_argument("--enough", type=int, default=EpisodeConfig.enough, help="feasible plans compared (default 3)")
     ap.add_argument("--no-grasp-check", action="store_true", help="plan candidates in the policy's order only")
+    ap.add_argument("--no-place-check", action="store_true", help="do not demote candidates with a blocked release")
     ap.add_argument("--fresh", action="store_true", help="ignore the episodes already recorded")
     ap.add_argument("--out", type=Path, default=RESULTS)
     args = ap.parse_args(argv)
@@ -137,6 +139,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         eta=args.eta,
         enough=args.enough,
         grasp_check=not args.no_grasp_check,
+        place_check=not args.no_place_check,
     )
     policy = None
     if args.source == "policy":
@@ -175,6 +178,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             "max_tries": cfg.max_tries,
             "enough": cfg.enough,
             "grasp_check": cfg.grasp_check,
+            "place_check": cfg.place_check,
         },
         "machine": f"{platform.machine()}, {platform.processor() or 'cpu'}",
     }

@@ -1,7 +1,8 @@
 """``comok predict``: task sentence + a user's point cloud -> candidate chains (chain JSON) for a
 robot's own planner. Runs the task planner, the region masks (from the cloud's labels) and the policy,
-then orders the candidates by the point-cloud grasp check (:mod:`comok.planning.grasp_check`; the
-cloud should not hold the robot's own points)."""
+then orders the candidates by the point-cloud grasp check (:mod:`comok.planning.grasp_check`) and
+moves those whose release puts the object into another object behind the rest
+(:mod:`comok.planning.place_check`, labelled clouds). The cloud should not hold the robot's own points."""
 
 from __future__ import annotations
 
@@ -24,12 +25,14 @@ def register(sub: Any) -> None:
     p.add_argument("--steps", type=int, default=8, help="sampler steps (default 8)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--no-grasp-check", action="store_true", help="keep the policy's order (no point-cloud grasp check)")
+    p.add_argument("--no-place-check", action="store_true", help="do not demote candidates with a blocked release")
     p.set_defaults(run=run)
 
 
 def run(args: argparse.Namespace) -> int:
     from comok.action import CandidateSet, save_chains
     from comok.planning.grasp_check import rank_by_grasp_check
+    from comok.planning.place_check import demote_blocked
     from comok.planning.task_planner import SentencePlanner
     from comok.policy.checkpoint import load_default_policy, load_policy
     from comok.policy.grounding_train import default_grounder
@@ -49,6 +52,9 @@ def run(args: argparse.Namespace) -> int:
     if not args.no_grasp_check:
         chains, clearance = rank_by_grasp_check(chains, cloud.points)
         checked = f"; grasp check: {sum(c > -math.inf for c in clearance)} clear"
+    if not args.no_place_check:
+        chains, blocked = demote_blocked(chains, cloud, [stage.env for stage in plan.stages])
+        checked += f"; release check: {sum(blocked)} blocked"
     t_policy = time.perf_counter()
     path = save_chains(Path(args.out), CandidateSet(tuple(chains), task=args.task))
     print(

@@ -1,7 +1,7 @@
 """One episode of the full loop in a simulated world, with the arm:
 
-observe (ray-cast point cloud) -> task planner -> policy (candidate chains) -> grasp check on the
-cloud -> end-effector targets, IK, collision-free paths and candidate selection -> execution by
+observe (ray-cast point cloud) -> task planner -> policy (candidate chains) -> grasp and release
+checks on the cloud -> end-effector targets, IK, collision-free paths and candidate selection -> execution by
 the position-controlled arm -> the task's success check.
 
 ``source="expert"`` replaces the perception and policy steps by the scene's ground-truth label set
@@ -52,6 +52,8 @@ class EpisodeConfig:
         grasp_check: Plan the policy's candidates in the order of their grasps' clearance on the
             observed cloud (:mod:`comok.planning.grasp_check`; its time counts as planning);
             off: in the policy's order.
+        place_check: Then move the candidates whose release puts the object into another object
+            (:mod:`comok.planning.place_check`) behind the others.
         regions: Where the stage regions come from: ``"labels"`` (the simulator's instance labels)
             or ``"grounding"`` (the learned grounding model on a cloud stripped of object labels,
             as a real sensor gives it; the robot's own points are still removed first).
@@ -66,6 +68,7 @@ class EpisodeConfig:
     max_tries: int = 16
     enough: int = 3
     grasp_check: bool = True
+    place_check: bool = True
     regions: str = "labels"
     motion: MotionConfig = field(default_factory=MotionConfig)
 
@@ -146,6 +149,7 @@ def run_episode(
     from comok.planning.chain_motion import select_plan
     from comok.planning.grasp_check import rank_by_grasp_check
     from comok.planning.ik import IKSolver
+    from comok.planning.place_check import demote_blocked
     from comok.worlds.recording import Recorder
     from comok.worlds.tasks import sample_scene, task_module
 
@@ -157,17 +161,20 @@ def run_episode(
     assert robot is not None and scene.gripper is not None
     if cfg.source == "policy":
         try:
-            chains, cloud = _policy_candidates(scene, sentence or scene.task_text, cfg, policy, timings, start)
+            chains, cloud, env = _policy_candidates(scene, sentence or scene.task_text, cfg, policy, timings, start)
         except ComokError as err:
             return EpisodeResult(task, seed, "perception_failed", str(err), timings)
     else:
-        chains, cloud = _expert_candidates(task, seed, cfg.split), None
+        chains, cloud, env = _expert_candidates(task, seed, cfg.split), None, []
         timings["sampling"] = time.perf_counter() - start
     result = EpisodeResult(task, seed, "no_path", "", timings, chains, cloud=cloud)
 
     t = time.perf_counter()
     if cloud is not None and cfg.grasp_check:
         chains, _ = rank_by_grasp_check(chains, without_robot(cloud).points)
+        result.candidates = chains
+    if cloud is not None and cfg.place_check:
+        chains, _ = demote_blocked(chains, without_robot(cloud), env)
         result.candidates = chains
     arm = ArmScene(scene.world, robot, scene.gripper)
     ik = IKSolver(robot, arm.T_w_base)
@@ -206,7 +213,8 @@ def run_episode(
 
 def _policy_candidates(
     scene: Any, sentence: str, cfg: EpisodeConfig, policy: Any, timings: dict[str, float], start: float
-) -> tuple[list[ActionChain], Any]:
+) -> tuple[list[ActionChain], Any, list[str | None]]:
+    """The policy's candidates, the observed cloud and the plan's o_env per stage."""
     from comok.planning.task_planner import SentencePlanner
     from comok.policy.checkpoint import load_default_policy
     from comok.policy.grounding_train import default_grounder
@@ -228,7 +236,7 @@ def _policy_candidates(
     sampler = SamplerConfig(num_candidates=cfg.candidates, steps=cfg.steps, eta=cfg.eta)
     chains = predict_cloud(policy, cloud, plan, sampler, scene.seed, grounder)
     timings["sampling"] = time.perf_counter() - t
-    return chains, cloud
+    return chains, cloud, [stage.env for stage in plan.stages]
 
 
 def _expert_candidates(task: str, seed: int, split: str) -> list[ActionChain]:

@@ -1,0 +1,108 @@
+"""Release check on the observed point cloud: does a candidate put the object it lets go of into
+another object?
+
+A held-object stage that ends a hold releases its object at the last frame. The object's observed
+points, moved by the candidate's object motion ``T_action[-1] @ inv(T_affordance)``, must keep
+``margin`` from every point of the *other* objects in the cloud: not the object itself, not the
+support surface (the ``table`` instance, else the dominant horizontal plane:
+:func:`comok.policy.observation.support_mask`) and not the stage's ``o_env`` (the rack a mug hangs
+on is meant to be touched). A candidate whose release has more than ``max_points`` such points
+within ``margin`` is *blocked*: it sets the object down on or into an obstacle. On held-out
+stable-placement episodes every failure with the object still in the hand at release had its
+release blocked this way (``docs/motion.md``).
+
+It needs instance labels for the held object and the stage's environment (a cloud without them
+leaves every candidate unblocked), and rigid objects (a rope's stage is not checked). The robot's
+own points must be removed first.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from comok.action import ActionChain
+from comok.errors import InvalidInputError
+from comok.geometry.numpy_api import inverse
+
+
+@dataclass(frozen=True)
+class PlaceCheckConfig:
+    """Attributes: margin [m] the released object must keep from other objects; max_points of
+    other objects allowed within it (sensor noise)."""
+
+    margin: float = 0.005
+    max_points: int = 2
+
+    def __post_init__(self) -> None:
+        if not 0 < self.margin <= 0.05:
+            raise InvalidInputError("margin", f"must be in (0, 0.05] m, got {self.margin!r}")
+        if not isinstance(self.max_points, int) or self.max_points < 0:
+            raise InvalidInputError("max_points", f"must be an integer >= 0, got {self.max_points!r}")
+
+
+def near_count(a: NDArray[np.float64], b: NDArray[np.float64], radius: float) -> int:
+    """How many points of ``b (M, 3)`` lie within ``radius`` of some point of ``a (N, 3)``."""
+    if len(a) == 0 or len(b) == 0:
+        return 0
+    lo, hi = a.min(0) - radius, a.max(0) + radius
+    b = b[np.all((b >= lo) & (b <= hi), axis=1)]  # only points near the object's box can count
+    chunk = max(1, 2_000_000 // len(a))  # about 16 MB of distances at a time
+    a2 = (a * a).sum(1)
+    hits = 0
+    for start in range(0, len(b), chunk):
+        part = b[start : start + chunk]
+        d2 = (part * part).sum(1)[:, None] + a2[None, :] - 2.0 * part @ a.T  # (chunk, N)
+        hits += int((d2.min(1) <= radius * radius).sum())
+    return hits
+
+
+def release_overlaps(
+    chain: ActionChain, cloud: Any, env: Sequence[str | None], cfg: PlaceCheckConfig | None = None
+) -> list[int]:
+    """Per releasing stage of ``chain``: the points of other objects within ``margin`` of its object
+    at the release. ``cloud`` is a labelled :class:`~comok.sensors.PointCloud` without the robot;
+    ``env[i]`` the ``o_env`` instance of stage ``i`` (or None)."""
+    from comok.policy.observation import support_mask
+
+    cfg = cfg or PlaceCheckConfig()
+    names = tuple(cloud.names)
+    points = np.asarray(cloud.points, np.float64)
+    support = support_mask(cloud)
+    stages = chain.stages
+    out = []
+    for i, stage in enumerate(stages):
+        releases = not stage.is_gripper and (i + 1 == len(stages) or stages[i + 1].is_gripper)
+        if not releases or stage.deformable or stage.manipulated not in names:
+            continue
+        own = cloud.instance == names.index(stage.manipulated)
+        keep = ~own & ~support & (cloud.instance >= 0)
+        env_name = env[i] if i < len(env) else None
+        if env_name in names:
+            keep &= cloud.instance != names.index(env_name)
+        M = stage.T_action_seq[-1] @ inverse(stage.T_affordance)
+        moved = points[own] @ M[:3, :3].T + M[:3, 3]
+        out.append(near_count(moved, points[keep], cfg.margin))
+    return out
+
+
+def release_blocked(
+    chain: ActionChain, cloud: Any, env: Sequence[str | None], cfg: PlaceCheckConfig | None = None
+) -> bool:
+    """Whether any release of ``chain`` has more than ``max_points`` other-object points within ``margin``."""
+    cfg = cfg or PlaceCheckConfig()
+    return any(n > cfg.max_points for n in release_overlaps(chain, cloud, env, cfg))
+
+
+def demote_blocked(
+    chains: Sequence[ActionChain], cloud: Any, env: Sequence[str | None], cfg: PlaceCheckConfig | None = None
+) -> tuple[list[ActionChain], list[bool]]:
+    """``chains`` with the blocked ones moved behind the others (each part keeps its order), and
+    the reordered chains' blocked flags."""
+    blocked = [release_blocked(c, cloud, env, cfg) for c in chains]
+    order = sorted(range(len(chains)), key=lambda i: blocked[i])  # stable
+    return [chains[i] for i in order], [blocked[i] for i in order]
