@@ -35,7 +35,7 @@ def test_predict_writes_valid_chains(tmp_path: Path, capsys: pytest.CaptureFixtu
     cloud_file = tabletop().save_npz(tmp_path / "scene.npz")
     out = tmp_path / "chains.json"
     args = ["predict", "--cloud", str(cloud_file), "--task", "hang the mug on the rack", "--out", str(out)]
-    assert main([*args, "--candidates", "6", "--steps", "4", "--no-grasp-check"]) == 0
+    assert main([*args, "--candidates", "6", "--steps", "4", "--no-grasp-check", "--no-place-check"]) == 0
     chains = load_chains(out)
     assert len(chains) == 6 and [s.manipulated for s in chains.candidates[0].stages] == ["gripper", "mug"]
     assert [s.num_frames for s in chains.candidates[0].stages] == [2, 3]
@@ -48,7 +48,8 @@ def test_predict_writes_valid_chains(tmp_path: Path, capsys: pytest.CaptureFixtu
     assert sorted(c.score for c in checked) == sorted(scores)
     clearance = [chain_clearance(c, tabletop().points) for c in checked]
     assert clearance == sorted(clearance, reverse=True)
-    assert "grasp check:" in capsys.readouterr().out
+    out_text = capsys.readouterr().out
+    assert "grasp check:" in out_text and "release check: 0 blocked" in out_text  # nothing but table and rack
 
 
 def test_support_is_found_without_labels_and_the_cloud_is_resampled() -> None:

@@ -18,6 +18,7 @@ from comok.planning.arm import ArmScene
 from comok.planning.chain_motion import select_plan
 from comok.planning.grasp_check import chain_clearance
 from comok.planning.ik import IKSolver
+from comok.planning.place_check import release_blocked
 from comok.worlds.floating import RELEASE_HOLD
 from comok.worlds.tasks import ground_truth, sample_scene, task_module
 
@@ -104,10 +105,15 @@ def test_policy_episode_reports_an_outcome_and_timings() -> None:
     assert result.outcome in OUTCOMES
     assert len(result.candidates) == 8
     assert result.timings["perception"] > 0 and result.timings["sampling"] > 0
-    # The candidates were planned in the order of their grasps' clearance on the observed cloud.
-    points = without_robot(result.cloud).points
-    clearance = [chain_clearance(c, points) for c in result.candidates]
-    assert clearance == sorted(clearance, reverse=True)
+    # The candidates were planned in the order of their grasps' clearance on the observed cloud,
+    # those with a blocked release last.
+    cloud = without_robot(result.cloud)
+    blocked = [release_blocked(c, cloud, [None, "rack"]) for c in result.candidates]
+    assert blocked == sorted(blocked)
+    for part in (False, True):
+        part_chains = [c for c, b in zip(result.candidates, blocked, strict=True) if b == part]
+        clearance = [chain_clearance(c, cloud.points) for c in part_chains]
+        assert clearance == sorted(clearance, reverse=True)
     record = result.to_dict()
     assert json.loads(json.dumps(record))["outcome"] == result.outcome
 
