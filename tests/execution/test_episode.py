@@ -21,8 +21,17 @@ from comok.planning.ik import IKSolver
 from comok.planning.place_check import release_blocked
 from comok.worlds.floating import RELEASE_HOLD
 from comok.worlds.tasks import ground_truth, sample_scene, task_module
+from comok.worlds.tasks.base import TaskScene
 
 pytest.importorskip("mujoco")
+
+
+def arm_scene(task: str, seed: int) -> tuple[TaskScene, ArmScene, IKSolver]:
+    """A held-out scene with the arm, its planning scene and an IK solver."""
+    scene = sample_scene(task, seed, arm=True)
+    assert scene.world.robot is not None and scene.gripper is not None
+    arm = ArmScene(scene.world, scene.world.robot, scene.gripper)
+    return scene, arm, IKSolver(scene.world.robot, arm.T_w_base)
 
 
 def test_expert_episode_with_the_arm_succeeds_within_a_minute() -> None:
@@ -42,10 +51,7 @@ def test_far_candidates_fail_as_unreachable_and_the_feasible_one_is_chosen() -> 
     shift = np.eye(4)
     shift[0, 3] = 1.5  # 1.5 m further out: beyond the arm's reach
     far = [ActionChain(tuple(Stage.gripper(s.task, shift @ s.T_action_seq) for s in c.stages)) for c in good[:2]]
-    scene = sample_scene("grasp", 3, arm=True)
-    assert scene.world.robot is not None and scene.gripper is not None
-    arm = ArmScene(scene.world, scene.world.robot, scene.gripper)
-    ik = IKSolver(scene.world.robot, arm.T_w_base)
+    _, arm, ik = arm_scene("grasp", 3)
     selection = select_plan(arm, ik, [*far, *good], arm.current_joints())
     assert [i for i, _ in selection.failures][:2] == [0, 1]
     assert all(err.kind == "unreachable" for _, err in selection.failures[:2])
@@ -56,10 +62,7 @@ def test_far_candidates_fail_as_unreachable_and_the_feasible_one_is_chosen() -> 
 
 def test_a_held_stage_ends_in_a_release_that_first_holds_still() -> None:
     chains = ground_truth(sample_scene("mug_on_rack", 0))[:4]
-    scene = sample_scene("mug_on_rack", 0, arm=True)
-    assert scene.world.robot is not None and scene.gripper is not None
-    arm = ArmScene(scene.world, scene.world.robot, scene.gripper)
-    ik = IKSolver(scene.world.robot, arm.T_w_base)
+    scene, arm, ik = arm_scene("mug_on_rack", 0)
     plan = select_plan(arm, ik, chains, arm.current_joints()).plan
     assert plan is not None
     kinds = [segment.kind for segment in plan.segments]
@@ -84,10 +87,7 @@ def test_a_grasp_that_closes_on_air_is_found_empty_after_the_lift() -> None:
         ActionChain((Stage.gripper(c.stages[0].task, up @ c.stages[0].T_action_seq), *c.stages[1:]))
         for c in ground_truth(sample_scene("mug_on_rack", 0))[:4]
     ]
-    scene = sample_scene("mug_on_rack", 0, arm=True)
-    assert scene.world.robot is not None and scene.gripper is not None
-    arm = ArmScene(scene.world, scene.world.robot, scene.gripper)
-    ik = IKSolver(scene.world.robot, arm.T_w_base)
+    scene, arm, ik = arm_scene("mug_on_rack", 0)
     plan = select_plan(arm, ik, chains, arm.current_joints()).plan
     assert plan is not None
     executor = ArmExecutor(arm, ik, on_grip=scene.info.get("on_grip"))
