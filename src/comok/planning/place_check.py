@@ -19,7 +19,7 @@ own points must be removed first.
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -61,41 +61,67 @@ def near_count(a: NDArray[np.float64], b: NDArray[np.float64], radius: float) ->
     return hits
 
 
+@dataclass
+class _PointSets:
+    """The cloud's point sets a release is checked with, computed once per (object, o_env) pair."""
+
+    cloud: Any
+    points: NDArray[np.float64] = field(init=False)
+    support: NDArray[np.bool_] = field(init=False)
+    cache: dict[tuple[str, str | None], tuple[NDArray[np.float64], NDArray[np.float64]]] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        from comok.policy.observation import support_mask
+
+        self.points = np.asarray(self.cloud.points, np.float64)
+        self.support = support_mask(self.cloud)
+
+    def get(self, name: str, env_name: str | None) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """``(object points, other objects' points)``."""
+        if (name, env_name) not in self.cache:
+            names, instance = tuple(self.cloud.names), self.cloud.instance
+            own = instance == names.index(name)
+            keep = ~own & ~self.support & (instance >= 0)
+            if env_name in names:
+                keep &= instance != names.index(env_name)
+            self.cache[name, env_name] = (self.points[own], self.points[keep])
+        return self.cache[name, env_name]
+
+
 def release_overlaps(
-    chain: ActionChain, cloud: Any, env: Sequence[str | None], cfg: PlaceCheckConfig | None = None
+    chain: ActionChain,
+    cloud: Any,
+    env: Sequence[str | None],
+    cfg: PlaceCheckConfig | None = None,
+    _sets: _PointSets | None = None,
 ) -> list[int]:
     """Per releasing stage of ``chain``: the points of other objects within ``margin`` of its object
     at the release. ``cloud`` is a labelled :class:`~comok.sensors.PointCloud` without the robot;
     ``env[i]`` the ``o_env`` instance of stage ``i`` (or None)."""
-    from comok.policy.observation import support_mask
-
     cfg = cfg or PlaceCheckConfig()
-    names = tuple(cloud.names)
-    points = np.asarray(cloud.points, np.float64)
-    support = support_mask(cloud)
+    sets = _sets or _PointSets(cloud)
     stages = chain.stages
     out = []
     for i, stage in enumerate(stages):
         releases = not stage.is_gripper and (i + 1 == len(stages) or stages[i + 1].is_gripper)
-        if not releases or stage.deformable or stage.manipulated not in names:
+        if not releases or stage.deformable or stage.manipulated not in cloud.names:
             continue
-        own = cloud.instance == names.index(stage.manipulated)
-        keep = ~own & ~support & (cloud.instance >= 0)
-        env_name = env[i] if i < len(env) else None
-        if env_name in names:
-            keep &= cloud.instance != names.index(env_name)
+        own, others = sets.get(stage.manipulated, env[i] if i < len(env) else None)
         M = stage.T_action_seq[-1] @ inverse(stage.T_affordance)
-        moved = points[own] @ M[:3, :3].T + M[:3, 3]
-        out.append(near_count(moved, points[keep], cfg.margin))
+        out.append(near_count(own @ M[:3, :3].T + M[:3, 3], others, cfg.margin))
     return out
 
 
 def release_blocked(
-    chain: ActionChain, cloud: Any, env: Sequence[str | None], cfg: PlaceCheckConfig | None = None
+    chain: ActionChain,
+    cloud: Any,
+    env: Sequence[str | None],
+    cfg: PlaceCheckConfig | None = None,
+    _sets: _PointSets | None = None,
 ) -> bool:
     """Whether any release of ``chain`` has more than ``max_points`` other-object points within ``margin``."""
     cfg = cfg or PlaceCheckConfig()
-    return any(n > cfg.max_points for n in release_overlaps(chain, cloud, env, cfg))
+    return any(n > cfg.max_points for n in release_overlaps(chain, cloud, env, cfg, _sets))
 
 
 def demote_blocked(
@@ -103,6 +129,7 @@ def demote_blocked(
 ) -> tuple[list[ActionChain], list[bool]]:
     """``chains`` with the blocked ones moved behind the others (each part keeps its order), and
     the reordered chains' blocked flags."""
-    blocked = [release_blocked(c, cloud, env, cfg) for c in chains]
+    sets = _PointSets(cloud)
+    blocked = [release_blocked(c, cloud, env, cfg, sets) for c in chains]
     order = sorted(range(len(chains)), key=lambda i: blocked[i])  # stable
     return [chains[i] for i in order], [blocked[i] for i in order]
