@@ -35,7 +35,6 @@ RESULTS = Path(__file__).parent / "results"
 
 def scene_rows(task: str, seed: int, policy: Any, candidates: int, execute: int) -> list[dict[str, Any]]:
     """One scene: per executed candidate, its rank, clearance [m] and success."""
-    from comok.execution.episode import without_robot
     from comok.planning.grasp_check import chain_clearance
     from comok.planning.task_planner import SentencePlanner
     from comok.policy.predict import predict_cloud
@@ -47,7 +46,7 @@ def scene_rows(task: str, seed: int, policy: Any, candidates: int, execute: int)
     cloud = scene.world.observe(default_cameras())
     plan = SentencePlanner(texts=policy.texts).plan(scene.task_text, objects=cloud.names)
     chains = predict_cloud(policy, cloud, plan, SamplerConfig(num_candidates=candidates), seed)
-    points = without_robot(cloud).points
+    points = cloud.without_robot().points
     rows = []
     for rank, chain in enumerate(chains[:execute]):
         ok = run_expert(sample_scene(task, seed, "heldout"), chain).success

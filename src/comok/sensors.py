@@ -156,6 +156,12 @@ class PointCloud:
         rgb = None if self.rgb is None else self.rgb[keep]
         return PointCloud(self.points[keep], self.instance[keep], self.names, rgb)
 
+    def without_robot(self) -> PointCloud:
+        """The cloud without the robot's own points: the instances named ``gripper*`` and ``base``
+        (the arm), as the simulated worlds label them."""
+        robot = [i for i, n in enumerate(self.names) if n.startswith("gripper") or n == "base"]
+        return self.select(~np.isin(self.instance, robot))
+
     def crop(self, x: tuple[float, float], y: tuple[float, float], z: tuple[float, float]) -> PointCloud:
         """The points inside the axis-aligned box ``x`` x ``y`` x ``z`` (each ``(min, max)`` [m])."""
         p = self.points

@@ -31,8 +31,7 @@ def register(sub: Any) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from comok.action import CandidateSet, save_chains
-    from comok.planning.grasp_check import rank_by_grasp_check
-    from comok.planning.place_check import demote_blocked
+    from comok.planning.ordering import order_candidates
     from comok.planning.task_planner import SentencePlanner
     from comok.policy.checkpoint import load_default_policy, load_policy
     from comok.policy.grounding_train import default_grounder
@@ -48,13 +47,13 @@ def run(args: argparse.Namespace) -> int:
     t_plan = time.perf_counter()
     sampler = SamplerConfig(num_candidates=args.candidates, steps=args.steps)
     chains = predict_cloud(policy, cloud, plan, sampler, args.seed, grounder)
-    checked = ""
-    if not args.no_grasp_check:
-        chains, clearance = rank_by_grasp_check(chains, cloud.points)
-        checked = f"; grasp check: {sum(c > -math.inf for c in clearance)} clear"
-    if not args.no_place_check:
-        chains, blocked = demote_blocked(chains, cloud, [stage.env for stage in plan.stages])
-        checked += f"; release check: {sum(blocked)} blocked"
+    env = [stage.env for stage in plan.stages]
+    ordered = order_candidates(chains, cloud, env, not args.no_grasp_check, not args.no_place_check)
+    chains, checked = ordered.chains, ""
+    if ordered.clearance is not None:
+        checked = f"; grasp check: {sum(c > -math.inf for c in ordered.clearance)} clear"
+    if ordered.blocked is not None:
+        checked += f"; release check: {sum(ordered.blocked)} blocked"
     t_policy = time.perf_counter()
     path = save_chains(Path(args.out), CandidateSet(tuple(chains), task=args.task))
     print(

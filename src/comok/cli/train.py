@@ -40,7 +40,9 @@ def register(sub: Any) -> None:
     a.add_argument("--candidates", type=int, default=32, help="candidates per scene (default 32)")
     a.add_argument("--check", type=int, default=8, help="candidates executed per scene, dense tasks (default 8)")
     a.add_argument("--steps", type=int, default=8, help="sampler steps (default 8)")
-    a.add_argument("--eta", type=float, default=1.0, help="sampler: share of fresh noise per step, 0 .. 1 (default 1)")
+    a.add_argument(
+        "--eta", type=float, help="sampler: share of fresh noise per step, 0 .. 1 (default: the sampler's, 1)"
+    )
     a.add_argument("--seed", type=int, default=0)
     a.add_argument("--no-execute", action="store_true", help="do not execute top candidates of sparse tasks")
     a.add_argument(
@@ -100,7 +102,7 @@ def run_eval(args: argparse.Namespace) -> int:
         candidates=args.candidates,
         check=args.check,
         steps=args.steps,
-        eta=args.eta,
+        eta=EvalConfig.eta if args.eta is None else args.eta,
         seed=args.seed,
         execute_sparse=not args.no_execute,
         grasp_check=not args.no_grasp_check,

@@ -147,9 +147,8 @@ def run_episode(
     from comok.execution.arm_executor import ArmExecutor
     from comok.planning.arm import ArmScene
     from comok.planning.chain_motion import select_plan
-    from comok.planning.grasp_check import rank_by_grasp_check
     from comok.planning.ik import IKSolver
-    from comok.planning.place_check import demote_blocked
+    from comok.planning.ordering import order_candidates
     from comok.worlds.recording import Recorder
     from comok.worlds.tasks import sample_scene, task_module
 
@@ -170,11 +169,8 @@ def run_episode(
     result = EpisodeResult(task, seed, "no_path", "", timings, chains, cloud=cloud)
 
     t = time.perf_counter()
-    if cloud is not None and cfg.grasp_check:
-        chains, _ = rank_by_grasp_check(chains, without_robot(cloud).points)
-        result.candidates = chains
-    if cloud is not None and cfg.place_check:
-        chains, _ = demote_blocked(chains, without_robot(cloud), env)
+    if cloud is not None:
+        chains = order_candidates(chains, cloud.without_robot(), env, cfg.grasp_check, cfg.place_check).chains
         result.candidates = chains
     arm = ArmScene(scene.world, robot, scene.gripper)
     ik = IKSolver(robot, arm.T_w_base)
@@ -248,9 +244,8 @@ def _expert_candidates(task: str, seed: int, split: str) -> list[ActionChain]:
 
 
 def without_robot(cloud: Any) -> Any:
-    """The cloud without the robot's own points (instances ``gripper*`` and the arm's ``base``)."""
-    robot = [i for i, n in enumerate(cloud.names) if n.startswith("gripper") or n == "base"]
-    return cloud.select(~np.isin(cloud.instance, robot))
+    """The cloud without the robot's own points (:meth:`comok.sensors.PointCloud.without_robot`)."""
+    return cloud.without_robot()
 
 
 def unlabelled(cloud: Any) -> Any:

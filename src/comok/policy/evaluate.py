@@ -127,10 +127,11 @@ def executed_once(outcome: dict[int, bool], record: SampleRecord, chain: ActionC
 
 
 def observed_points(record: SampleRecord) -> NDArray[np.float64]:
-    """The record's cloud without the robot's own points (instances ``gripper*``). ``(N, 3)`` [m]."""
-    robot = [i for i, n in enumerate(record.names) if n.startswith("gripper")]
-    points: NDArray[np.float64] = np.asarray(record.points, np.float64)[~np.isin(record.instance, robot)]
-    return points
+    """The record's cloud without the robot's own points. ``(N, 3)`` [m]."""
+    from comok.sensors import PointCloud
+
+    cloud = PointCloud(record.points, record.instance, record.names).without_robot()
+    return np.asarray(cloud.points, np.float64)
 
 
 def execute(record: SampleRecord, chain: ActionChain) -> bool:
