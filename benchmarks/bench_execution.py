@@ -3,13 +3,16 @@ task, each the full loop with the arm (:func:`comok.execution.episode.run_episod
 
 Run: ``.venv/bin/python benchmarks/bench_execution.py [--episodes 50] [--source policy|expert]
 [--tasks ...] [--model DIR] [--eta E] [--enough K] [--no-grasp-check]
-[--no-place-check]``.
+[--no-place-check] [--open-loop]``.
 
 Per task: success rate, the failure taxonomy (no candidate planned: ``unreachable`` /
 ``in_collision`` / ``no_path``; executed but the check failed: ``grasp_slip`` when a held object
 had left the hand, else ``task_failed``) and the median
 wall time of each step of the loop (perception, sampling, IK, planning, execution). Scenes are
-held-out seeds ``--first-seed`` .. ``+ episodes - 1``. Every finished episode is appended to
+held-out seeds ``--first-seed`` .. ``+ episodes - 1``. With the closed loop (the default) the
+table also gives, over the episodes that took a second look, the median distance [mm] of the
+held object from where the hand should have carried it (``carried``) and from where the
+tracking put it (``tracked``), both against the simulator's true pose. Every finished episode is appended to
 ``benchmarks/results/execution_<source>.jsonl`` at once, and a rerun skips what is there
 (resumable; ``--fresh`` starts over). Writes ``execution_<source>.json``, ``.md`` and ``.png``.
 """
@@ -70,17 +73,27 @@ def summarise(rows: Sequence[dict[str, Any]], tasks: Sequence[str]) -> dict[str,
             "median_seconds": {k: statistics.median(r["timings"][k] for r in mine) for k in TIMING_KEYS},
             "failed_seeds": [r["seed"] for r in mine if r["outcome"] != "success"],
         }
+        looks = [t for r in mine for t in r.get("tracking", []) if "tracked_error_mm" in t]
+        if looks:
+            out[task]["tracking"] = {
+                "looks": len(looks),
+                "trusted": sum(t["trusted"] for t in looks),
+                "carried_error_mm": statistics.median(t["carried_error_mm"] for t in looks),
+                "tracked_error_mm": statistics.median(t["tracked_error_mm"] for t in looks),
+            }
     return out
 
 
 def markdown(summary: dict[str, dict[str, Any]], meta: dict[str, Any]) -> str:
     head = "| task | episodes | success | target | " + " | ".join(OUTCOMES[1:]) + " | "
-    head += " | ".join(f"{k} [s]" for k in TIMING_KEYS) + " |"
-    lines = [head, "|" + "---|" * (4 + len(OUTCOMES) - 1 + len(TIMING_KEYS))]
+    head += " | ".join(f"{k} [s]" for k in TIMING_KEYS) + " | held object carried / tracked [mm] |"
+    lines = [head, "|" + "---|" * (5 + len(OUTCOMES) - 1 + len(TIMING_KEYS))]
     for task, s in summary.items():
         row = [task, str(s["episodes"]), f"{s['success_rate']:.0%}", f"{s['target']:.0%}"]
         row += [str(s["outcomes"][k]) for k in OUTCOMES[1:]]
         row += [f"{s['median_seconds'][k]:.2f}" for k in TIMING_KEYS]
+        tr = s.get("tracking")
+        row.append("-" if tr is None else f"{tr['carried_error_mm']:.1f} / {tr['tracked_error_mm']:.1f}")
         lines.append("| " + " | ".join(row) + " |")
     return (
         f"# Overall execution ({meta['source']})\n\nHeld-out scenes, seeds {meta['first_seed']}.."
@@ -128,6 +141,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--enough", type=int, default=EpisodeConfig.enough, help="feasible plans compared (default 3)")
     ap.add_argument("--no-grasp-check", action="store_true", help="plan candidates in the policy's order only")
     ap.add_argument("--no-place-check", action="store_true", help="do not demote candidates with a blocked release")
+    ap.add_argument("--open-loop", action="store_true", help="no second look at the held object")
     ap.add_argument("--fresh", action="store_true", help="ignore the episodes already recorded")
     ap.add_argument("--out", type=Path, default=RESULTS)
     args = ap.parse_args(argv)
@@ -140,6 +154,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         enough=args.enough,
         grasp_check=not args.no_grasp_check,
         place_check=not args.no_place_check,
+        closed_loop=not args.open_loop,
     )
     policy = None
     if args.source == "policy":
@@ -179,6 +194,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             "enough": cfg.enough,
             "grasp_check": cfg.grasp_check,
             "place_check": cfg.place_check,
+            "closed_loop": cfg.closed_loop,
         },
         "machine": f"{platform.machine()}, {platform.processor() or 'cpu'}",
     }

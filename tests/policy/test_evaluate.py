@@ -36,16 +36,18 @@ def test_errors_are_to_the_closest_truth() -> None:
     assert errors["realised_r_deg"][1] == pytest.approx(10.0)
 
 
-def test_observed_points_leave_out_the_robot() -> None:
+def test_observed_cloud_leaves_out_the_robot() -> None:
     from comok.data.schema import SampleRecord
-    from comok.policy.evaluate import observed_points
+    from comok.policy.evaluate import observed_cloud
 
     points = np.arange(12.0).reshape(4, 3)
     record = SampleRecord.__new__(SampleRecord)
     object.__setattr__(record, "points", points)
     object.__setattr__(record, "instance", np.array([0, 1, 2, -1]))
     object.__setattr__(record, "names", ("mug", "gripper/base", "table"))
-    assert np.array_equal(observed_points(record), points[[0, 2, 3]])
+    cloud = observed_cloud(record)
+    assert np.array_equal(cloud.points, points[[0, 2, 3]])
+    assert [cloud.names[i] for i in cloud.instance[:2]] == ["mug", "table"] and cloud.instance[2] == -1
 
 
 @pytest.mark.slow
@@ -62,6 +64,6 @@ def test_dense_task_valid_ratios_in_both_orders(tmp_path: Path) -> None:
     report = evaluate_actions(load_default_policy(), data, tmp_path / "eval", cfg, progress=False)
     task = report["tasks"]["grasp"]
     assert task["checked"] == 3
-    for key in ("valid_ratio", "valid_ratio_grasp_checked", "top1_success", "top1_success_grasp_checked"):
+    for key in ("valid_ratio", "valid_ratio_checked", "top1_success", "top1_success_checked"):
         assert task[key] in (0.0, 1 / 3, 2 / 3, 1.0), (key, task[key])
-    assert "valid, grasp-checked order" in (tmp_path / "eval" / "actions.md").read_text()
+    assert "valid, checked order" in (tmp_path / "eval" / "actions.md").read_text()

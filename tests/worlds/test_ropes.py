@@ -25,8 +25,8 @@ STIFFEST = ropes.RopeParams("train", 0, length=0.25, radius=0.003, bending_stiff
 
 
 def test_rope_instances_are_deterministic_and_split() -> None:
-    assert ropes.NUM_INSTANCES == {"train": 6, "heldout": 3}
-    assert num_instances("rope", "train") == 6
+    assert ropes.NUM_INSTANCES == {"train": 24, "heldout": 3}
+    assert num_instances("rope", "train") == 24
     seen = set()
     for split, n in ropes.NUM_INSTANCES.items():
         for i in range(n):
@@ -39,9 +39,9 @@ def test_rope_instances_are_deterministic_and_split() -> None:
             assert p.mass == pytest.approx(ropes.DENSITY * math.pi * p.radius**2 * p.length)
             assert p.young * math.pi * p.radius**4 / 4 == pytest.approx(p.bending_stiffness)
             seen.add(p.length)
-    assert len(seen) == 9  # train and held-out instances are all different
+    assert len(seen) == 27  # train and held-out instances are all different
     with pytest.raises(InvalidInputError):
-        ropes.make("train", 6)
+        ropes.make("train", 24)
     with pytest.raises(InvalidInputError):
         ropes.make("test", 0)
     with pytest.raises(InvalidInputError):
@@ -49,7 +49,7 @@ def test_rope_instances_are_deterministic_and_split() -> None:
 
 
 def test_clamp_instances_and_slot_frame() -> None:
-    assert clamps.NUM_INSTANCES == {"train": 3, "heldout": 2}
+    assert clamps.NUM_INSTANCES == {"train": 24, "heldout": 2}
     for split, n in clamps.NUM_INSTANCES.items():
         for i in range(n):
             a = get_asset("clamp", split, i)

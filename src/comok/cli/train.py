@@ -46,7 +46,9 @@ def register(sub: Any) -> None:
     a.add_argument("--seed", type=int, default=0)
     a.add_argument("--no-execute", action="store_true", help="do not execute top candidates of sparse tasks")
     a.add_argument(
-        "--no-grasp-check", action="store_true", help="dense tasks: skip the valid ratio in grasp-checked order"
+        "--no-grasp-check",
+        action="store_true",
+        help="dense tasks: skip the valid ratio in checked order (the order `comok predict` writes)",
     )
     a.add_argument("--out", metavar="DIR", help="report folder (default RUN/eval-<split>)")
     a.add_argument("--no-progress", action="store_true")

@@ -24,10 +24,13 @@ from comok.action import GRIPPER, ActionChain, Stage
 from comok.errors import InvalidInputError
 from comok.tasks import TASK_NAMES, check_task_name
 
-GENERATOR_VERSION = "comok.data/5"
+GENERATOR_VERSION = "comok.data/6"
 """Written into every sample; bump it when generation changes what a seed produces. 3: the
 cable-insertion keypoint's x points to the inserted end; 4: cable free ends reach 3/4 of the slot;
-5: the cameras see at 320 x 240 instead of 160 x 120 (four times the object points)."""
+5: the cameras see at 320 x 240 instead of 160 x 120 (four times the object points); 6: more
+training shapes of the fixtures (racks 30 instead of 6, clamps 24 instead of 3, ropes 24 instead
+of 6), so a model learns the stick and the slot rather than a few instances (held-out instances
+and scenes unchanged)."""
 SPLITS: tuple[str, ...] = ("train", "heldout")
 NO_INSTANCE = -1
 """Instance id of ``"gripper"`` (not a point-cloud instance), of a missing ``o_env`` and of unlabelled points."""

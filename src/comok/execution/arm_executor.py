@@ -67,6 +67,8 @@ class ArmExecutor:
     on_grip: Callable[[bool], None] | None = None
     sim_seconds: float = 0.0
     holds: list[HoldCheck] = field(default_factory=list)
+    closed_at: dict[int, Pose] = field(default_factory=dict)
+    """The measured TCP pose when the fingers closed, by stage."""
 
     def __post_init__(self) -> None:
         mujoco = require_mujoco()
@@ -118,8 +120,13 @@ class ArmExecutor:
         actuate_gripper(self.world, self._grip, self.handles, close, settle, opening, self.on_grip, hold)
         self.sim_seconds += float(self.world.data.time - before)
 
+    def tcp_now(self) -> Pose:
+        """The TCP pose at the arm's measured joint values (not the commanded ones)."""
+        return self.arm.tcp_pose(self.world.data.qpos[self._qadr].astype(np.float64))
+
     def run_segment(self, segment: Segment) -> None:
         if segment.kind == "close":
+            self.closed_at[segment.stage] = self.tcp_now()  # stage index within the plan's chain
             self.grip(close=True)
         elif segment.kind in ("open", "release"):
             self.grip(close=False, opening=segment.opening, hold=RELEASE_HOLD if segment.kind == "release" else 0.0)
@@ -127,11 +134,11 @@ class ArmExecutor:
             cfg = self.config
             self.follow(segment.path, cfg.velocity if segment.kind == "free" else cfg.cartesian_velocity)
 
-    def execute(self, plan: ChainPlan) -> float:
-        """Run every segment of ``plan``; returns the wall time [s]."""
+    def execute(self, plan: ChainPlan, first: int = 0, stop: int | None = None) -> float:
+        """Run the segments ``first .. stop - 1`` of ``plan`` (default: all); returns the wall time [s]."""
         start = time.perf_counter()
-        previous = None
-        for segment in plan.segments:
+        previous = plan.segments[first - 1] if first > 0 else None
+        for segment in plan.segments[first:stop]:
             if segment.kind == "release":
                 self._check_hold(plan, segment.stage, "before release")
             self.run_segment(segment)
@@ -151,4 +158,4 @@ class ArmExecutor:
             return
         name = stages[stage].manipulated
         held = bool(self.world.contacts(name, self.handles.base_body))
-        self.holds.append(HoldCheck(stage, name, when, held))
+        self.holds.append(HoldCheck(stage + plan.first_stage, name, when, held))

@@ -2,7 +2,9 @@
 
 observe (ray-cast point cloud) -> task planner -> policy (candidate chains) -> grasp and release
 checks on the cloud -> end-effector targets, IK, collision-free paths and candidate selection -> execution by
-the position-controlled arm -> the task's success check.
+the position-controlled arm -> the task's success check. With ``closed_loop`` the arm stops at the
+lead-in of a held-object stage, looks again and re-targets the rest of the chain to where the
+object is seen in the hand (:mod:`comok.execution.closed_loop`).
 
 ``source="expert"`` replaces the perception and policy steps by the scene's ground-truth label set
 (computed in a floating-gripper twin of the same seeded scene, shuffled by the seed): it measures
@@ -19,6 +21,7 @@ after the lift or before the release: :class:`~comok.execution.arm_executor.Hold
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import time
 from collections import Counter
 from dataclasses import dataclass, field
@@ -29,6 +32,7 @@ import numpy as np
 
 from comok.action import ActionChain
 from comok.errors import MOTION_FAILURES, ComokError, InvalidInputError, MotionError
+from comok.execution.closed_loop import Tracking, TrackingConfig
 from comok.planning.motion import MotionConfig
 
 SOURCES = ("policy", "expert")
@@ -54,6 +58,8 @@ class EpisodeConfig:
             off: in the policy's order.
         place_check: Then move the candidates whose release puts the object into another object
             (:mod:`comok.planning.place_check`) behind the others.
+        closed_loop: Re-observe the held object at the lead-in of its stage and re-target the
+            stage to where it is seen (policy source; rigid objects); ``tracking`` sets how.
         regions: Where the stage regions come from: ``"labels"`` (the simulator's instance labels)
             or ``"grounding"`` (the learned grounding model on a cloud stripped of object labels,
             as a real sensor gives it; the robot's own points are still removed first).
@@ -69,8 +75,10 @@ class EpisodeConfig:
     enough: int = 3
     grasp_check: bool = True
     place_check: bool = True
+    closed_loop: bool = True
     regions: str = "labels"
     motion: MotionConfig = field(default_factory=MotionConfig)
+    tracking: TrackingConfig = field(default_factory=TrackingConfig)
 
     def __post_init__(self) -> None:
         if self.split not in ("train", "heldout"):
@@ -106,6 +114,7 @@ class EpisodeResult:
     figures: dict[str, float] = field(default_factory=dict)
     failures: dict[str, int] = field(default_factory=dict)
     holds: list[Any] = field(default_factory=list)  # HoldCheck per check while executing
+    tracking: list[Tracking] = field(default_factory=list)  # the closed loop's second looks
     cloud: Any = None  # the observed PointCloud (policy source)
 
     @property
@@ -130,6 +139,7 @@ class EpisodeResult:
             "figures": self.figures,
             "failures": self.failures,
             "holds": [{"stage": h.stage, "when": h.when, "held": h.held} for h in self.holds],
+            "tracking": [tr.to_dict() for tr in self.tracking],
         }
 
 
@@ -190,7 +200,10 @@ def run_episode(
     recorder = Recorder(scene.world) if render is not None else None
     with recorder if recorder is not None else contextlib.nullcontext():
         try:
-            executor.execute(selection.plan)
+            if cfg.closed_loop and cloud is not None:
+                result.tracking = execute_closed_loop(scene, executor, selection.plan, cloud, cfg, timings)
+            else:
+                executor.execute(selection.plan)
             check = task_module(task).check_success(scene, executor)
             result.outcome = "success" if check.success else "task_failed"
             result.reason, result.figures = check.reason, dict(check.figures)
@@ -199,12 +212,82 @@ def run_episode(
                 result.outcome, result.reason = "grasp_slip", f"{lost.describe()}; {check.reason}"
         except MotionError as err:  # a move inside the success check (lift and shake) was not possible
             result.outcome, result.reason = "task_failed", f"success check could not move the hand: {err}"
-    timings["execution"] = time.perf_counter() - t
+    timings["execution"] = time.perf_counter() - t - sum(timings.pop(k, 0.0) for k in _LOOP_KEYS)
     result.sim_seconds = executor.sim_seconds
     result.holds = list(executor.holds)
     if recorder is not None and render is not None:
         recorder.save(render)
     return result
+
+
+_LOOP_KEYS = ("loop_perception", "loop_planning")
+
+
+def execute_closed_loop(
+    scene: Any, executor: Any, plan: Any, cloud: Any, cfg: EpisodeConfig, timings: dict[str, float]
+) -> list[Tracking]:
+    """Execute ``plan``, stopping at the lead-in of its first rigid held-object stage to look
+    again and re-plan the rest from there (:mod:`comok.execution.closed_loop`); falls back to the
+    plan's own moves when the object is not seen well enough or the re-targeted rest cannot be
+    planned. The second look's time counts as perception, the re-planning's as planning (also
+    kept apart in ``timings`` under :data:`_LOOP_KEYS` for the caller to subtract from execution)."""
+    from comok.execution.closed_loop import retarget, track_held, truth_errors
+    from comok.geometry.numpy_api import inverse
+    from comok.planning.arm import Attachment
+    from comok.planning.chain_motion import plan_chain
+    from comok.worlds.world import default_cameras
+
+    segments = plan.segments
+    k = next(
+        (
+            i
+            for i in range(1, len(segments))
+            if segments[i].kind == "straight"
+            and segments[i - 1].kind == "free"
+            and segments[i].stage == segments[i - 1].stage
+            and segments[i].stage in plan.held
+            and not plan.held[segments[i].stage].deformable
+        ),
+        None,
+    )
+    if k is None:
+        executor.execute(plan)
+        return []
+    stage = segments[k].stage
+    held = plan.held[stage]
+    T_w_obj_start = scene.world.pose(held.name)  # for the simulation-only truth figures
+    executor.execute(plan, stop=k)
+    t = time.perf_counter()
+    now = scene.world.observe(default_cameras()).without_robot()
+    T_close = executor.closed_at[max(i for i in executor.closed_at if i < stage)]
+    T_now = executor.tcp_now()
+    before = cloud.without_robot()
+    tracking = track_held(before, now, held.name, T_close, T_now, cfg.tracking)
+    C_true = scene.world.pose(held.name) @ inverse(T_w_obj_start)
+    tracking = truth_errors(tracking, before, C_true, T_close, T_now)
+    seen = time.perf_counter()
+    timings["perception"] += seen - t
+    timings["loop_perception"] = seen - t
+    if not tracking.trusted or tracking.motion is None:
+        executor.execute(plan, first=k)
+        return [tracking]
+    opening = next((s.opening for s in segments[k:] if s.kind == "release"), None)
+    attached = Attachment(held.name, inverse(T_now) @ tracking.motion @ T_close @ held.T_tcp_obj)
+    try:
+        rest = plan_chain(
+            executor.arm, executor.ik, retarget(plan.chain, stage, tracking.motion, T_now), executor.q_cmd,
+            cfg.motion, held=attached, release_opening=opening,
+        )  # fmt: skip
+    except MotionError as err:
+        tracking = dataclasses.replace(tracking, reason=f"re-targeted stage not planned ({err}); kept the plan")
+        executor.execute(plan, first=k)
+        return [tracking]
+    finally:
+        timings["planning"] += time.perf_counter() - seen
+        timings["loop_planning"] = time.perf_counter() - seen
+    rest.first_stage = plan.first_stage + stage
+    executor.execute(rest)
+    return [tracking]
 
 
 def _policy_candidates(

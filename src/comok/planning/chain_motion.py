@@ -51,11 +51,16 @@ class Segment:
 
 @dataclass
 class ChainPlan:
-    """The arm's motion for one chain: ``segments`` in order, from ``q_start``."""
+    """The arm's motion for one chain: ``segments`` in order, from ``q_start``; ``held``: the
+    attachment in force during each held-object stage (by stage index), as planned;
+    ``first_stage``: the index of the chain's first stage in the task's whole chain (a re-planned
+    rest of a chain starts later)."""
 
     chain: ActionChain
     q_start: Joints
     segments: list[Segment] = field(default_factory=list)
+    held: dict[int, Attachment] = field(default_factory=dict)
+    first_stage: int = 0
 
     @property
     def joint_length(self) -> float:
@@ -64,9 +69,18 @@ class ChainPlan:
 
 
 def plan_chain(
-    scene: ArmScene, ik: IKSolver, chain: ActionChain, q_start: Joints, config: MotionConfig | None = None
+    scene: ArmScene,
+    ik: IKSolver,
+    chain: ActionChain,
+    q_start: Joints,
+    config: MotionConfig | None = None,
+    held: Attachment | None = None,
+    release_opening: float | None = None,
 ) -> ChainPlan:
-    """The whole motion for ``chain`` from ``q_start`` (see the module docstring).
+    """The whole motion for ``chain`` from ``q_start`` (see the module docstring). A chain that
+    starts with its object in hand (``chain.T_w_ee_grasp``) takes that object's attachment as
+    ``held`` and the fingers' opening [m] at its release as ``release_opening`` (default: fully
+    open).
 
     Raises:
         MotionError: ``UnreachableError`` / ``InCollisionError`` / ``NoPathError``, naming the stage.
@@ -76,11 +90,13 @@ def plan_chain(
     plan = ChainPlan(chain, np.asarray(q_start, np.float64).copy())
     q = plan.q_start
     tcp_targets = chain.ee_targets()  # T_w_tcp per frame (identity flange offset: the TCP itself)
-    attached: Attachment | None = None
-    release_opening = scene.gripper.open_ctrl
+    attached = held
+    release_opening = scene.gripper.open_ctrl if release_opening is None else release_opening
     stages = chain.stages
     for i, (stage, T_w_tcp) in enumerate(zip(stages, tcp_targets, strict=True)):
         name = f"stage {i + 1} ({stage.manipulated})"
+        if attached is not None and not stage.is_gripper:
+            plan.held[i] = attached
 
         def collision_free(qq: Joints, att: Attachment | None = attached) -> bool:
             return scene.valid(qq, att)

@@ -47,18 +47,24 @@ class PlaceCheckConfig:
 
 def near_count(a: NDArray[np.float64], b: NDArray[np.float64], radius: float) -> int:
     """How many points of ``b (M, 3)`` lie within ``radius`` of some point of ``a (N, 3)``."""
+    return int(near_mask(a, b, radius).sum())
+
+
+def near_mask(a: NDArray[np.float64], b: NDArray[np.float64], radius: float) -> NDArray[np.bool_]:
+    """Which points of ``b (M, 3)`` lie within ``radius`` of some point of ``a (N, 3)``."""
+    mask = np.zeros(len(b), bool)
     if len(a) == 0 or len(b) == 0:
-        return 0
+        return mask
     lo, hi = a.min(0) - radius, a.max(0) + radius
-    b = b[np.all((b >= lo) & (b <= hi), axis=1)]  # only points near the object's box can count
+    box = np.flatnonzero(np.all((b >= lo) & (b <= hi), axis=1))  # only points near the object's box can count
     chunk = max(1, 2_000_000 // len(a))  # about 16 MB of distances at a time
     a2 = (a * a).sum(1)
-    hits = 0
-    for start in range(0, len(b), chunk):
-        part = b[start : start + chunk]
+    for start in range(0, len(box), chunk):
+        rows = box[start : start + chunk]
+        part = b[rows]
         d2 = (part * part).sum(1)[:, None] + a2[None, :] - 2.0 * part @ a.T  # (chunk, N)
-        hits += int((d2.min(1) <= radius * radius).sum())
-    return hits
+        mask[rows] = d2.min(1) <= radius * radius
+    return mask
 
 
 @dataclass

@@ -14,8 +14,9 @@ Per task, for each evaluated scene the policy samples ``num_candidates`` chains:
   on the table within 1 cm, upright within 15 degrees, touching no obstacle, released, moved). The
   top-ranked candidate and the next ``check - 1`` in rank order are executed. With
   ``grasp_check`` the table also gives the valid ratio of the first ``check`` candidates in the
-  order ``comok predict`` writes them: by the clearance of their grasps on the observed cloud
-  (:func:`comok.planning.grasp_check.rank_by_grasp_check`, the robot's own points left out).
+  order ``comok predict`` writes them and episodes plan them
+  (:func:`comok.planning.ordering.order_candidates` on the observed cloud, the robot's own points
+  left out: by the clearance of their grasps, then releases into another object last).
 - mug on rack / cable insertion / pour also get the executed success of the top-ranked candidate
   when ``execute_sparse`` is set.
 
@@ -44,10 +45,11 @@ from comok.data.schema import SampleRecord
 from comok.errors import InvalidInputError
 from comok.fileio import atomic_write_text
 from comok.geometry.numpy_api import inverse
-from comok.planning.grasp_check import rank_by_grasp_check
+from comok.planning.ordering import order_candidates
 from comok.policy.checkpoint import LoadedPolicy
 from comok.policy.predict import predict_batch
 from comok.policy.sampler import SamplerConfig
+from comok.sensors import PointCloud
 
 SPARSE = ("mug_on_rack", "cable_insertion")
 DENSE = ("grasp", "stable_placement")
@@ -60,7 +62,7 @@ class EvalConfig:
     """Attributes: scenes per task; candidates per scene; check: candidates executed per scene
     (dense tasks); steps: sampler steps; eta: the sampler's fresh-noise share; seed;
     execute_sparse: also execute the top candidate of the sparse tasks and pour; grasp_check: also
-    the valid ratio in grasp-checked order (dense tasks)."""
+    the valid ratio in checked order (dense tasks; :func:`~comok.planning.ordering.order_candidates`)."""
 
     scenes: int = 20
     candidates: int = 32
@@ -126,12 +128,9 @@ def executed_once(outcome: dict[int, bool], record: SampleRecord, chain: ActionC
     return outcome[id(chain)]
 
 
-def observed_points(record: SampleRecord) -> NDArray[np.float64]:
-    """The record's cloud without the robot's own points. ``(N, 3)`` [m]."""
-    from comok.sensors import PointCloud
-
-    cloud = PointCloud(record.points, record.instance, record.names).without_robot()
-    return np.asarray(cloud.points, np.float64)
+def observed_cloud(record: SampleRecord) -> PointCloud:
+    """The record's labelled cloud without the robot's own points."""
+    return PointCloud(record.points, record.instance, record.names).without_robot()
 
 
 def execute(record: SampleRecord, chain: ActionChain) -> bool:
@@ -208,7 +207,7 @@ def evaluate_task(
             valid, checked, top_ok = valid + sum(ok), checked + len(ok), top_ok + int(ok[0])
             executed += 1
             if cfg.grasp_check:
-                ordered, _ = rank_by_grasp_check(chains, observed_points(record))
+                ordered = order_candidates(chains, observed_cloud(record), record.stage_env).chains
                 ok = [executed_once(outcome, record, c) for c in ordered[: cfg.check]]
                 valid_gc, top_gc = valid_gc + sum(ok), top_gc + int(ok[0])
         elif cfg.execute_sparse:
@@ -221,8 +220,8 @@ def evaluate_task(
         result["valid_ratio"] = valid / max(checked, 1)
         result["checked"] = checked
         if cfg.grasp_check:
-            result["valid_ratio_grasp_checked"] = valid_gc / max(checked, 1)
-            result["top1_success_grasp_checked"] = top_gc / max(executed, 1)
+            result["valid_ratio_checked"] = valid_gc / max(checked, 1)
+            result["top1_success_checked"] = top_gc / max(executed, 1)
     if executed:
         result["top1_success"] = top_ok / executed
     return result
@@ -249,7 +248,7 @@ def write_report(out: Path, report: dict[str, Any], plots: dict[str, Any]) -> No
         "",
         "| task | scenes | t err median [mm] | t mean | t p90 | rot err median [deg] | rot mean | rot p90 "
         "| realised t median [mm] | realised rot median [deg] | keypoint t median [mm] | keypoint rot median [deg] "
-        "| valid ratio | valid, grasp-checked order | top-1 success |",
+        "| valid ratio | valid, checked order | top-1 success |",
         "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
 
@@ -263,7 +262,7 @@ def write_report(out: Path, report: dict[str, Any], plots: dict[str, Any]) -> No
         t, rot = r.get("t_mm", {}), r.get("r_deg", {})
         rt, rr = r.get("realised_t_mm", {}), r.get("realised_r_deg", {})
         kt, kr = r.get("keypoint_t_mm", {}), r.get("keypoint_r_deg", {})
-        vr, top, vg = r.get("valid_ratio"), r.get("top1_success"), r.get("valid_ratio_grasp_checked")
+        vr, top, vg = r.get("valid_ratio"), r.get("top1_success"), r.get("valid_ratio_checked")
         lines.append(
             f"| {task} | {r['scenes']} | {fmt(t.get('median'))} | {fmt(t.get('mean'))} | {fmt(t.get('p90'))} "
             f"| {fmt(rot.get('median'))} | {fmt(rot.get('mean'))} | {fmt(rot.get('p90'))} "
@@ -276,8 +275,8 @@ def write_report(out: Path, report: dict[str, Any], plots: dict[str, Any]) -> No
         "Errors are to the closest ground-truth chain at the last frame of the last stage; realised = the",
         "candidate's object motion applied to the true keypoint; keypoint = the last stage's predicted",
         "T_affordance against the true ones. Valid ratio: executed candidates passing the task's physics",
-        "check, the first in the policy's rank order; grasp-checked order: the first in the order of",
-        "their grasps' clearance on the cloud, as `comok predict` writes them. ![errors](errors.png)",
+        "check, the first in the policy's rank order; checked order: the first in the order `comok predict`",
+        "writes them (grasp clearance on the cloud, then releases into another object last). ![errors](errors.png)",
         "",
     ]
     atomic_write_text(out / "actions.md", "\n".join(lines))
@@ -308,7 +307,6 @@ def plot_errors(path: Path, report: dict[str, Any]) -> None:
 
 
 def plot_candidates(path: Path, record: SampleRecord, chains: Sequence[ActionChain]) -> None:
-    from comok.sensors import PointCloud
     from comok.worlds.render import plot_cloud
 
     frames = [c.stages[-1].T_action_seq[-1] for c in chains]

@@ -47,7 +47,7 @@ from comok.errors import InvalidInputError
 from comok.worlds.assets import Geom, ObjectAsset, family_rng, frame_from_axes
 
 FAMILY = "clamp"
-NUM_INSTANCES = {"train": 3, "heldout": 2}
+NUM_INSTANCES = {"train": 24, "heldout": 2}
 PARAM_SPACE: dict[str, tuple[float, float]] = {
     "slot_width": (0.008, 0.024),
     "slot_depth": (0.02, 0.04),

@@ -30,7 +30,7 @@ import numpy as np
 from comok.worlds.assets import Geom, ObjectAsset, family_rng, frame_from_axes
 
 FAMILY = "rack"
-NUM_INSTANCES = {"train": 6, "heldout": 3}
+NUM_INSTANCES = {"train": 30, "heldout": 3}
 PARAM_SPACE: dict[str, tuple[float, float]] = {
     "kind": (0, 2),
     "post_height": (0.22, 0.32),

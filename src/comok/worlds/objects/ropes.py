@@ -55,7 +55,7 @@ from comok.worlds.mj import mat_to_wxyz, require_mujoco
 
 Pose = NDArray[np.float64]
 FAMILY = "rope"
-NUM_INSTANCES = {"train": 6, "heldout": 3}
+NUM_INSTANCES = {"train": 24, "heldout": 3}
 PARAM_SPACE: dict[str, tuple[float, float]] = {
     "length": (0.25, 0.5),
     "radius": (0.003, 0.006),
