@@ -3,16 +3,16 @@ task, each the full loop with the arm (:func:`comok.execution.episode.run_episod
 
 Run: ``.venv/bin/python benchmarks/bench_execution.py [--episodes 50] [--source policy|expert]
 [--tasks ...] [--model DIR] [--eta E] [--enough K] [--no-grasp-check]
-[--no-place-check] [--open-loop]``.
+[--no-place-check] [--closed-loop]``.
 
 Per task: success rate, the failure taxonomy (no candidate planned: ``unreachable`` /
 ``in_collision`` / ``no_path``; executed but the check failed: ``grasp_slip`` when a held object
 had left the hand, else ``task_failed``) and the median
 wall time of each step of the loop (perception, sampling, IK, planning, execution). Scenes are
-held-out seeds ``--first-seed`` .. ``+ episodes - 1``. With the closed loop (the default) the
-table also gives, over the episodes that took a second look, the median distance [mm] of the
-held object from where the hand should have carried it (``carried``) and from where the
-tracking put it (``tracked``), both against the simulator's true pose. Every finished episode is appended to
+held-out seeds ``--first-seed`` .. ``+ episodes - 1``. With ``--closed-loop`` the table also
+gives, over the episodes that took a second look, the median distance [mm] of the held object
+from where the hand should have carried it (``carried``) and from where the tracking put it
+(``tracked``), both against the simulator's true pose. Every finished episode is appended to
 ``benchmarks/results/execution_<source>.jsonl`` at once, and a rerun skips what is there
 (resumable; ``--fresh`` starts over). Writes ``execution_<source>.json``, ``.md`` and ``.png``.
 """
@@ -141,7 +141,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--enough", type=int, default=EpisodeConfig.enough, help="feasible plans compared (default 3)")
     ap.add_argument("--no-grasp-check", action="store_true", help="plan candidates in the policy's order only")
     ap.add_argument("--no-place-check", action="store_true", help="do not demote candidates with a blocked release")
-    ap.add_argument("--open-loop", action="store_true", help="no second look at the held object")
+    ap.add_argument("--closed-loop", action="store_true", help="look again at a held object before its stage")
     ap.add_argument("--fresh", action="store_true", help="ignore the episodes already recorded")
     ap.add_argument("--out", type=Path, default=RESULTS)
     args = ap.parse_args(argv)
@@ -154,7 +154,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         enough=args.enough,
         grasp_check=not args.no_grasp_check,
         place_check=not args.no_place_check,
-        closed_loop=not args.open_loop,
+        closed_loop=args.closed_loop,
     )
     policy = None
     if args.source == "policy":

@@ -161,7 +161,7 @@ def test_policy_episode_on_grounded_regions() -> None:
 
 
 def test_closed_loop_episode_looks_again_and_tracks_the_held_mug() -> None:
-    result = run_episode("mug_on_rack", 0)
+    result = run_episode("mug_on_rack", 0, EpisodeConfig(closed_loop=True))
     assert len(result.tracking) == 1, result.reason
     look = result.tracking[0]
     assert look.name == "mug" and look.trusted, look.reason
@@ -169,5 +169,5 @@ def test_closed_loop_episode_looks_again_and_tracks_the_held_mug() -> None:
     # the re-planned rest of the chain ended in the release, the mug in the hand until then
     assert [(h.stage, h.when, h.held) for h in result.holds] == [(1, "after lift", True), (1, "before release", True)]
     assert json.loads(json.dumps(result.to_dict()))["tracking"][0]["trusted"]
-    open_loop = run_episode("mug_on_rack", 0, EpisodeConfig(closed_loop=False))
+    open_loop = run_episode("mug_on_rack", 0)  # the default
     assert open_loop.tracking == [] and open_loop.outcome in OUTCOMES

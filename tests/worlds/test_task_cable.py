@@ -47,7 +47,7 @@ def test_sampling_is_reproducible_and_laid_out(scene) -> None:  # type: ignore[n
     assert gap >= ci.ROPE_CLAMP_GAP
     assert scene.world.model.opt.integrator == mujoco.mjtIntegrator.mjINT_DISCRETE
     train = ci.sample(0, "train", gripper=False)
-    assert train.split == "train" and 0 <= train.info["rope_index"] < 6
+    assert train.split == "train" and 0 <= train.info["rope_index"] < ropes.NUM_INSTANCES["train"]
 
 
 def test_bad_arguments_raise() -> None:

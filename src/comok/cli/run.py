@@ -19,6 +19,8 @@ def register(sub: Any) -> None:
     p.add_argument("--model", metavar="DIR", help="model or run folder (default: the shipped model)")
     p.add_argument("--candidates", type=int, default=32)
     p.add_argument("--steps", type=int, default=8, help="sampler steps (default 8)")
+    p.add_argument("--closed-loop", action="store_true",
+                   help="look again at a held object before its stage, re-target the stage")  # fmt: skip
     p.add_argument("--render", metavar="VIDEO", help="write the execution as a .gif or .mp4")
     p.add_argument("--json", metavar="FILE", help="write the episode record as JSON")
     p.set_defaults(run=run)
@@ -35,7 +37,13 @@ def run(args: argparse.Namespace) -> int:
     check_seed(args.seed)
     if args.render:
         check_video_path(args.render)
-    cfg = EpisodeConfig(split=args.split, source=args.source, candidates=args.candidates, steps=args.steps)
+    cfg = EpisodeConfig(
+        split=args.split,
+        source=args.source,
+        candidates=args.candidates,
+        steps=args.steps,
+        closed_loop=args.closed_loop,
+    )
     policy = None
     if args.source == "policy":
         policy = load_policy(args.model) if args.model else load_default_policy()
@@ -45,6 +53,10 @@ def run(args: argparse.Namespace) -> int:
     status = "success" if result.success else f"FAILED ({result.outcome})"
     print(f"{spec.name} (matched {similarity:.2f}), {args.split} scene {args.seed}: {status}: {result.reason}")
     print(f"candidates {len(result.candidates)}, executed #{result.chosen}; " + result.timing_line())
+    for look in result.tracking:
+        done = "re-targeted" if look.trusted and not look.reason else f"kept the plan: {look.reason}"
+        off = f"{look.shift_mm:.1f} mm / {look.shift_deg:.1f} deg"
+        print(f"closed loop: the {look.name} was {off} from where the hand carried it; {done}")
     if args.render:
         print(f"video: {args.render}")
     if args.json:

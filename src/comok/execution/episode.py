@@ -2,7 +2,7 @@
 
 observe (ray-cast point cloud) -> task planner -> policy (candidate chains) -> grasp and release
 checks on the cloud -> end-effector targets, IK, collision-free paths and candidate selection -> execution by
-the position-controlled arm -> the task's success check. With ``closed_loop`` the arm stops at the
+the position-controlled arm -> the task's success check. With ``closed_loop`` (opt-in) the arm stops at the
 lead-in of a held-object stage, looks again and re-targets the rest of the chain to where the
 object is seen in the hand (:mod:`comok.execution.closed_loop`).
 
@@ -59,7 +59,8 @@ class EpisodeConfig:
         place_check: Then move the candidates whose release puts the object into another object
             (:mod:`comok.planning.place_check`) behind the others.
         closed_loop: Re-observe the held object at the lead-in of its stage and re-target the
-            stage to where it is seen (policy source; rigid objects); ``tracking`` sets how.
+            stage to where it is seen (policy source; rigid objects); ``tracking`` sets how. Off
+            by default: it did not raise the success rates measured so far (``docs/motion.md``).
         regions: Where the stage regions come from: ``"labels"`` (the simulator's instance labels)
             or ``"grounding"`` (the learned grounding model on a cloud stripped of object labels,
             as a real sensor gives it; the robot's own points are still removed first).
@@ -75,7 +76,7 @@ class EpisodeConfig:
     enough: int = 3
     grasp_check: bool = True
     place_check: bool = True
-    closed_loop: bool = True
+    closed_loop: bool = False
     regions: str = "labels"
     motion: MotionConfig = field(default_factory=MotionConfig)
     tracking: TrackingConfig = field(default_factory=TrackingConfig)
