@@ -31,9 +31,8 @@ from numpy.typing import NDArray
 
 from comok.action import ActionChain
 from comok.errors import InvalidInputError
-from comok.geometry.numpy_api import inverse
+from comok.geometry.numpy_api import inverse, rotation_distance
 from comok.geometry.registration import Registration, icp
-from comok.policy.evaluate import rotation_angle_deg
 
 Pose = NDArray[np.float64]
 
@@ -130,7 +129,7 @@ def track_held(
         return Tracking(name, None, None, 0.0, 0.0, False, "the object is not seen again near the hand")
     reg = icp(expected, target, max_distance=cfg.gate, min_distance=cfg.final_gate, iterations=cfg.iterations)
     shift_mm = 1000 * float(np.linalg.norm(reg.T[:3, 3] + (reg.T[:3, :3] - np.eye(3)) @ expected.mean(0)))
-    shift_deg = float(rotation_angle_deg(reg.T[:3, :3], np.eye(3)))
+    shift_deg = float(np.degrees(rotation_distance(reg.T, np.eye(4))))
     if reg.inliers < cfg.min_inliers or not reg.rms <= cfg.max_rms:
         reason = f"registration not trusted: {100 * reg.inliers:.0f}% of the points paired, rms {1000 * reg.rms:.1f} mm"
         return Tracking(name, None, reg, shift_mm, shift_deg, False, reason)
