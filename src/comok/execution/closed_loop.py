@@ -2,9 +2,11 @@
 
 A grasp is planned from the first observation on the assumption that the object moves rigidly
 with the hand from the moment the fingers close. It does not quite: closing the fingers pushes it,
-and it slides in the fingers while carried (in mug-on-rack episodes 1 to 8 mm before the hanging
-moves start). So, at the lead-in of a held-object stage (the hand has carried the object there and
-the straight moves through the stage's frames are next), the episode looks again:
+and it slides in the fingers while carried (in 50 held-out mug-on-rack episodes the mug was a
+median 6.3 mm from where the hand should have carried it when the hanging moves started:
+``benchmarks/results/closed_loop/``). So, at the lead-in of a held-object stage (the hand has
+carried the object there and the straight moves through the stage's frames are next), the
+episode looks again:
 
 1. ``track_held``: the object's points of the first observation, moved with the hand (from the
    TCP at the close to the TCP now), are registered to its points in the new observation

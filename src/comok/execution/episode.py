@@ -180,8 +180,9 @@ def run_episode(
     result = EpisodeResult(task, seed, "no_path", "", timings, chains, cloud=cloud)
 
     t = time.perf_counter()
-    if cloud is not None:
-        chains = order_candidates(chains, cloud.without_robot(), env, cfg.grasp_check, cfg.place_check).chains
+    observed = cloud.without_robot() if cloud is not None else None
+    if observed is not None:
+        chains = order_candidates(chains, observed, env, cfg.grasp_check, cfg.place_check).chains
         result.candidates = chains
     arm = ArmScene(scene.world, robot, scene.gripper)
     ik = IKSolver(robot, arm.T_w_base)
@@ -197,12 +198,13 @@ def run_episode(
     result.chosen = selection.index
 
     t = time.perf_counter()
+    counted = timings["perception"] + timings["planning"]  # the closed loop adds to both while executing
     executor = ArmExecutor(arm, ik, cfg.motion, on_grip=scene.info.get("on_grip"))
     recorder = Recorder(scene.world) if render is not None else None
     with recorder if recorder is not None else contextlib.nullcontext():
         try:
-            if cfg.closed_loop and cloud is not None:
-                result.tracking = execute_closed_loop(scene, executor, selection.plan, cloud, cfg, timings)
+            if cfg.closed_loop and observed is not None:
+                result.tracking = execute_closed_loop(scene, executor, selection.plan, observed, cfg, timings)
             else:
                 executor.execute(selection.plan)
             check = task_module(task).check_success(scene, executor)
@@ -213,7 +215,8 @@ def run_episode(
                 result.outcome, result.reason = "grasp_slip", f"{lost.describe()}; {check.reason}"
         except MotionError as err:  # a move inside the success check (lift and shake) was not possible
             result.outcome, result.reason = "task_failed", f"success check could not move the hand: {err}"
-    timings["execution"] = time.perf_counter() - t - sum(timings.pop(k, 0.0) for k in _LOOP_KEYS)
+    loop = timings["perception"] + timings["planning"] - counted
+    timings["execution"] = time.perf_counter() - t - loop
     result.sim_seconds = executor.sim_seconds
     result.holds = list(executor.holds)
     if recorder is not None and render is not None:
@@ -221,17 +224,14 @@ def run_episode(
     return result
 
 
-_LOOP_KEYS = ("loop_perception", "loop_planning")
-
-
 def execute_closed_loop(
-    scene: Any, executor: Any, plan: Any, cloud: Any, cfg: EpisodeConfig, timings: dict[str, float]
+    scene: Any, executor: Any, plan: Any, observed: Any, cfg: EpisodeConfig, timings: dict[str, float]
 ) -> list[Tracking]:
     """Execute ``plan``, stopping at the lead-in of its first rigid held-object stage to look
     again and re-plan the rest from there (:mod:`comok.execution.closed_loop`); falls back to the
     plan's own moves when the object is not seen well enough or the re-targeted rest cannot be
-    planned. The second look's time counts as perception, the re-planning's as planning (also
-    kept apart in ``timings`` under :data:`_LOOP_KEYS` for the caller to subtract from execution)."""
+    planned. ``observed``: the first cloud without the robot's points. The second look's time is
+    added to ``timings["perception"]``, the re-planning's to ``timings["planning"]``."""
     from comok.execution.closed_loop import retarget, track_held, truth_errors
     from comok.geometry.numpy_api import inverse
     from comok.planning.arm import Attachment
@@ -262,13 +262,11 @@ def execute_closed_loop(
     now = scene.world.observe(default_cameras()).without_robot()
     T_close = executor.closed_at[max(i for i in executor.closed_at if i < stage)]
     T_now = executor.tcp_now()
-    before = cloud.without_robot()
-    tracking = track_held(before, now, held.name, T_close, T_now, cfg.tracking)
+    tracking = track_held(observed, now, held.name, T_close, T_now, cfg.tracking)
     C_true = scene.world.pose(held.name) @ inverse(T_w_obj_start)
-    tracking = truth_errors(tracking, before, C_true, T_close, T_now)
+    tracking = truth_errors(tracking, observed, C_true, T_close, T_now)
     seen = time.perf_counter()
     timings["perception"] += seen - t
-    timings["loop_perception"] = seen - t
     if not tracking.trusted or tracking.motion is None:
         executor.execute(plan, first=k)
         return [tracking]
@@ -285,7 +283,6 @@ def execute_closed_loop(
         return [tracking]
     finally:
         timings["planning"] += time.perf_counter() - seen
-        timings["loop_planning"] = time.perf_counter() - seen
     rest.first_stage = plan.first_stage + stage
     executor.execute(rest)
     return [tracking]

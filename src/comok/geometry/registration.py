@@ -9,8 +9,9 @@ pairs (Kabsch: SVD of their cross-covariance, the reflection case folded back in
 Pairs are taken both ways (each source point's nearest target point and each target point's
 nearest source point): one-way pairs let a surface seen from a new side slide over the old view,
 pulled by where the two views happen to be sampled densely. On a mug's symmetric body, rotation
-about its axis is seen only through the handle, and the two-way pairs hold that rotation better
-(``benchmarks/bench_tracking.py`` measures it).
+about its axis is seen only through the handle, and the two-way pairs hold that rotation better.
+``benchmarks/bench_execution.py --closed-loop`` tables the tracking's error against the
+simulator's true pose.
 """
 
 from __future__ import annotations
