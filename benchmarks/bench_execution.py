@@ -3,7 +3,7 @@ task, each the full loop with the arm (:func:`comok.execution.episode.run_episod
 
 Run: ``.venv/bin/python benchmarks/bench_execution.py [--episodes 50] [--source policy|expert]
 [--tasks ...] [--model DIR] [--eta E] [--enough K] [--no-grasp-check]
-[--no-place-check] [--closed-loop]``.
+[--no-place-check] [--no-env-check] [--closed-loop]``.
 
 Per task: success rate, the failure taxonomy (no candidate planned: ``unreachable`` /
 ``in_collision`` / ``no_path``; executed but the check failed: ``grasp_slip`` when a held object
@@ -141,6 +141,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--enough", type=int, default=EpisodeConfig.enough, help="feasible plans compared (default 3)")
     ap.add_argument("--no-grasp-check", action="store_true", help="plan candidates in the policy's order only")
     ap.add_argument("--no-place-check", action="store_true", help="do not demote candidates with a blocked release")
+    ap.add_argument("--no-env-check", action="store_true", help="do not demote candidates moving through their o_env")
     ap.add_argument("--closed-loop", action="store_true", help="look again at a held object before its stage")
     ap.add_argument("--fresh", action="store_true", help="ignore the episodes already recorded")
     ap.add_argument("--out", type=Path, default=RESULTS)
@@ -154,6 +155,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         enough=args.enough,
         grasp_check=not args.no_grasp_check,
         place_check=not args.no_place_check,
+        env_check=not args.no_env_check,
         closed_loop=args.closed_loop,
     )
     policy = None
@@ -194,6 +196,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             "enough": cfg.enough,
             "grasp_check": cfg.grasp_check,
             "place_check": cfg.place_check,
+            "env_check": cfg.env_check,
             "closed_loop": cfg.closed_loop,
         },
         "machine": f"{platform.machine()}, {platform.processor() or 'cpu'}",

@@ -12,6 +12,7 @@ import pytest
 
 from comok.action import ActionChain, Stage
 from comok.cli.main import main
+from comok.errors import InvalidInputError
 from comok.execution.arm_executor import ArmExecutor
 from comok.execution.episode import OUTCOMES, TIMING_KEYS, EpisodeConfig, run_episode, without_robot
 from comok.planning.arm import ArmScene
@@ -58,6 +59,19 @@ def test_far_candidates_fail_as_unreachable_and_the_feasible_one_is_chosen() -> 
     assert selection.plan is not None and selection.index is not None and selection.index >= 2
     only_far = select_plan(arm, ik, far, arm.current_joints())
     assert only_far.plan is None and only_far.dominant_failure == "unreachable"
+
+
+def test_the_best_check_tier_wins_over_a_shorter_path() -> None:
+    chains = ground_truth(sample_scene("grasp", 3))[:3]
+    _, arm, ik = arm_scene("grasp", 3)
+    q0 = arm.current_joints()
+    plain = select_plan(arm, ik, chains, q0)
+    assert plain.feasible == 3 and plain.index is not None
+    worse = [0 if i != plain.index else 1 for i in range(3)]  # demote the shortest path's candidate
+    tiered = select_plan(arm, ik, chains, q0, tiers=worse)
+    assert tiered.index is not None and tiered.index != plain.index and worse[tiered.index] == 0
+    with pytest.raises(InvalidInputError, match="tiers"):
+        select_plan(arm, ik, chains, q0, tiers=[0])
 
 
 def test_a_held_stage_ends_in_a_release_that_first_holds_still() -> None:

@@ -1,8 +1,9 @@
 """``comok predict``: task sentence + a user's point cloud -> candidate chains (chain JSON) for a
 robot's own planner. Runs the task planner, the region masks (from the cloud's labels) and the policy,
-then orders the candidates by the point-cloud grasp check (:mod:`comok.planning.grasp_check`) and
-moves those whose release puts the object into another object behind the rest
-(:mod:`comok.planning.place_check`, labelled clouds). The cloud should not hold the robot's own points."""
+then orders the candidates by the point-cloud grasp check (:mod:`comok.planning.grasp_check`),
+moves those whose held object passes through its ``o_env`` behind (:mod:`comok.planning.env_check`)
+and those whose release puts the object into another object behind the rest
+(:mod:`comok.planning.place_check`; both need labelled clouds). The cloud should not hold the robot's own points."""
 
 from __future__ import annotations
 
@@ -26,6 +27,7 @@ def register(sub: Any) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--no-grasp-check", action="store_true", help="keep the policy's order (no point-cloud grasp check)")
     p.add_argument("--no-place-check", action="store_true", help="do not demote candidates with a blocked release")
+    p.add_argument("--no-env-check", action="store_true", help="do not demote candidates moving through their o_env")
     p.set_defaults(run=run)
 
 
@@ -48,10 +50,14 @@ def run(args: argparse.Namespace) -> int:
     sampler = SamplerConfig(num_candidates=args.candidates, steps=args.steps)
     chains = predict_cloud(policy, cloud, plan, sampler, args.seed, grounder)
     env = [stage.env for stage in plan.stages]
-    ordered = order_candidates(chains, cloud, env, not args.no_grasp_check, not args.no_place_check)
+    ordered = order_candidates(
+        chains, cloud, env, not args.no_grasp_check, not args.no_place_check, not args.no_env_check
+    )
     chains, checked = ordered.chains, ""
     if ordered.clearance is not None:
         checked = f"; grasp check: {sum(c > -math.inf for c in ordered.clearance)} clear"
+    if ordered.overlap is not None:
+        checked += f"; env check: {sum(n > 0 for n in ordered.overlap)} through their o_env"
     if ordered.blocked is not None:
         checked += f"; release check: {sum(ordered.blocked)} blocked"
     t_policy = time.perf_counter()

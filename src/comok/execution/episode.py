@@ -52,12 +52,15 @@ class EpisodeConfig:
         steps: Sampler steps.
         eta: The sampler's share of fresh noise per step (:class:`~comok.policy.sampler.SamplerConfig`).
         max_tries: Candidates planned at most (ranked order).
-        enough: Stop planning once this many are feasible; the shortest joint path among them wins.
+        enough: Stop planning once this many are feasible; the shortest joint path among them wins
+            (among those the env and release checks passed, when any did).
         grasp_check: Plan the policy's candidates in the order of their grasps' clearance on the
             observed cloud (:mod:`comok.planning.grasp_check`; its time counts as planning);
             off: in the policy's order.
         place_check: Then move the candidates whose release puts the object into another object
             (:mod:`comok.planning.place_check`) behind the others.
+        env_check: Move the candidates whose held object passes through its stage's ``o_env``
+            (:mod:`comok.planning.env_check`) behind the others, before the release check.
         closed_loop: Re-observe the held object at the lead-in of its stage and re-target the
             stage to where it is seen (policy source; rigid objects); ``tracking`` sets how. Off
             by default: it did not raise the success rates measured so far (``docs/motion.md``).
@@ -76,6 +79,7 @@ class EpisodeConfig:
     enough: int = 3
     grasp_check: bool = True
     place_check: bool = True
+    env_check: bool = True
     closed_loop: bool = False
     regions: str = "labels"
     motion: MotionConfig = field(default_factory=MotionConfig)
@@ -181,12 +185,14 @@ def run_episode(
 
     t = time.perf_counter()
     observed = cloud.without_robot() if cloud is not None else None
+    tiers = None
     if observed is not None:
-        chains = order_candidates(chains, observed, env, cfg.grasp_check, cfg.place_check).chains
+        ordered = order_candidates(chains, observed, env, cfg.grasp_check, cfg.place_check, cfg.env_check)
+        chains, tiers = ordered.chains, ordered.tiers
         result.candidates = chains
     arm = ArmScene(scene.world, robot, scene.gripper)
     ik = IKSolver(robot, arm.T_w_base)
-    selection = select_plan(arm, ik, chains, arm.current_joints(), cfg.motion, cfg.max_tries, cfg.enough)
+    selection = select_plan(arm, ik, chains, arm.current_joints(), cfg.motion, cfg.max_tries, cfg.enough, tiers)
     timings["ik"] = ik.seconds
     timings["planning"] = time.perf_counter() - t - ik.seconds
     result.failures = dict(Counter(failure.kind for _, failure in selection.failures))

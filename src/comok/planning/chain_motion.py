@@ -19,7 +19,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from comok.action import ActionChain
-from comok.errors import MotionError
+from comok.errors import InvalidInputError, MotionError
 from comok.geometry.numpy_api import inverse
 from comok.planning.arm import ArmScene, Attachment
 from comok.planning.ik import IKSolver
@@ -207,11 +207,18 @@ def select_plan(
     config: MotionConfig | None = None,
     max_tries: int = 8,
     enough: int = 3,
+    tiers: Sequence[int] | None = None,
 ) -> Selection:
     """Plan the candidates in ranked order (at most ``max_tries``, stopping once ``enough`` are
-    feasible) and keep the feasible plan with the shortest joint path (the paper's rule)."""
+    feasible) and keep the feasible plan with the shortest joint path (the paper's rule). With
+    ``tiers`` (one per candidate, lower is better: the point-cloud checks' verdicts,
+    :class:`comok.planning.ordering.Ordered`), the shortest path inside the best feasible tier."""
+    if tiers is not None and len(tiers) != len(candidates):
+        raise InvalidInputError(
+            "tiers", f"{len(tiers)} tiers for {len(candidates)} candidates", "give one per candidate"
+        )
     out = Selection(None, None)
-    best: tuple[float, int, ChainPlan] | None = None
+    best: tuple[int, float, int, ChainPlan] | None = None
     for index, chain in enumerate(candidates[:max_tries]):
         out.tried += 1
         try:
@@ -220,10 +227,11 @@ def select_plan(
             out.failures.append((index, err))
             continue
         out.feasible += 1
-        if best is None or plan.joint_length < best[0]:
-            best = (plan.joint_length, index, plan)
+        key = (tiers[index] if tiers is not None else 0, plan.joint_length, index, plan)
+        if best is None or key[:2] < best[:2]:
+            best = key
         if out.feasible >= enough:
             break
     if best is not None:
-        out.plan, out.index = best[2], best[1]
+        out.plan, out.index = best[3], best[2]
     return out

@@ -1,5 +1,6 @@
-"""The order in which candidates are planned: the policy's ranking, then the two checks on the
-observed cloud, grasp clearance (:mod:`comok.planning.grasp_check`) and blocked releases last
+"""The order in which candidates are planned: the policy's ranking, then the three checks on the
+observed cloud, grasp clearance (:mod:`comok.planning.grasp_check`), held objects moved through
+their ``o_env`` behind the rest (:mod:`comok.planning.env_check`) and blocked releases last
 (:mod:`comok.planning.place_check`). Episodes and ``comok predict`` both order with
 :func:`order_candidates`."""
 
@@ -10,18 +11,24 @@ from dataclasses import dataclass
 from typing import Any
 
 from comok.action import ActionChain
+from comok.planning.env_check import EnvCheckConfig, rank_by_env_check
 from comok.planning.grasp_check import rank_by_grasp_check
 from comok.planning.place_check import demote_blocked
 
 
 @dataclass(frozen=True)
 class Ordered:
-    """Attributes: chains in planning order; clearance [m] and blocked flags of those chains, None
-    for a check that was off (clearance is that of the grasp-check order, before demotion)."""
+    """Attributes: chains in planning order; clearance [m], ``o_env`` overlap and blocked flags of
+    those chains, None for a check that was off (clearance is that of the grasp-check order and
+    overlap that of the env-check order, before the later checks reorder); tiers: per chain in
+    planning order, 0 when it passed the env and release checks, 1 when the env check demoted it, 2
+    for a blocked release, 3 for both (the selection compares path lengths inside the best tier)."""
 
     chains: list[ActionChain]
     clearance: list[float] | None
     blocked: list[bool] | None
+    overlap: list[int] | None = None
+    tiers: list[int] | None = None
 
 
 def order_candidates(
@@ -30,13 +37,23 @@ def order_candidates(
     env: Sequence[str | None],
     grasp_check: bool = True,
     place_check: bool = True,
+    env_check: bool = True,
 ) -> Ordered:
     """``chains`` (the policy's ranking) reordered by the grasp check on ``cloud`` (a
-    :class:`~comok.sensors.PointCloud` without the robot's points), then with blocked releases
-    moved last; ``env[i]`` is stage ``i``'s ``o_env``."""
-    ordered, clearance, blocked = list(chains), None, None
+    :class:`~comok.sensors.PointCloud` without the robot's points), then with held objects moved
+    through their ``o_env`` behind, then with blocked releases moved last; ``env[i]`` is stage
+    ``i``'s ``o_env``."""
+    ordered, clearance, blocked, overlap = list(chains), None, None, None
+    tier = {id(c): 0 for c in ordered}
     if grasp_check:
         ordered, clearance = rank_by_grasp_check(ordered, cloud.points)
+    if env_check:
+        cfg = EnvCheckConfig()
+        ordered, overlap = rank_by_env_check(ordered, cloud, env, cfg)
+        for chain, n in zip(ordered, overlap, strict=True):
+            tier[id(chain)] += int(n > cfg.max_points)
     if place_check:
         ordered, blocked = demote_blocked(ordered, cloud, env)
-    return Ordered(ordered, clearance, blocked)
+        for chain, b in zip(ordered, blocked, strict=True):
+            tier[id(chain)] += 2 * int(b)
+    return Ordered(ordered, clearance, blocked, overlap, [tier[id(c)] for c in ordered])

@@ -16,9 +16,10 @@ Per task, for each evaluated scene the policy samples ``num_candidates`` chains:
   ``grasp_check`` the table also gives the valid ratio of the first ``check`` candidates in the
   order ``comok predict`` writes them and episodes plan them
   (:func:`comok.planning.ordering.order_candidates` on the observed cloud, the robot's own points
-  left out: by the clearance of their grasps, then releases into another object last).
+  left out: by the clearance of their grasps, held objects moved through their ``o_env`` behind,
+  then releases into another object last).
 - mug on rack / cable insertion / pour also get the executed success of the top-ranked candidate
-  when ``execute_sparse`` is set.
+  when ``execute_sparse`` is set, and with ``grasp_check`` that of the first in checked order.
 
 Writes ``actions.md`` (table, seed, split, commit, checkpoint), ``actions.json`` (every figure and
 per-candidate errors), ``errors.png`` (histograms) and ``candidates_<task>.png`` (the top
@@ -62,7 +63,8 @@ class EvalConfig:
     """Attributes: scenes per task; candidates per scene; check: candidates executed per scene
     (dense tasks); steps: sampler steps; eta: the sampler's fresh-noise share; seed;
     execute_sparse: also execute the top candidate of the sparse tasks and pour; grasp_check: also
-    the valid ratio in checked order (dense tasks; :func:`~comok.planning.ordering.order_candidates`)."""
+    the valid ratio and top-1 success in checked order
+    (:func:`~comok.planning.ordering.order_candidates`)."""
 
     scenes: int = 20
     candidates: int = 32
@@ -201,8 +203,8 @@ def evaluate_task(
         if task in SPARSE:
             for key, v in closest_errors(chains, record.chains).items():
                 errors.setdefault(key, []).extend(v.tolist())
+        outcome: dict[int, bool] = {}  # id(chain) -> valid, so a chain in both orders runs once
         if task in DENSE:
-            outcome: dict[int, bool] = {}  # id(chain) -> valid, so a chain in both orders runs once
             ok = [executed_once(outcome, record, c) for c in chains[: cfg.check]]  # the top in rank order
             valid, checked, top_ok = valid + sum(ok), checked + len(ok), top_ok + int(ok[0])
             executed += 1
@@ -211,7 +213,10 @@ def evaluate_task(
                 ok = [executed_once(outcome, record, c) for c in ordered[: cfg.check]]
                 valid_gc, top_gc = valid_gc + sum(ok), top_gc + int(ok[0])
         elif cfg.execute_sparse:
-            top_ok, executed = top_ok + int(execute(record, chains[0])), executed + 1
+            top_ok, executed = top_ok + int(executed_once(outcome, record, chains[0])), executed + 1
+            if cfg.grasp_check:
+                first = order_candidates(chains, observed_cloud(record), record.stage_env).chains[0]
+                top_gc += int(executed_once(outcome, record, first))
     result: dict[str, Any] = {"scenes": len(indices), "candidates": cfg.candidates}
     for key, values in errors.items():
         result[key] = summary(np.asarray(values))
@@ -221,9 +226,10 @@ def evaluate_task(
         result["checked"] = checked
         if cfg.grasp_check:
             result["valid_ratio_checked"] = valid_gc / max(checked, 1)
-            result["top1_success_checked"] = top_gc / max(executed, 1)
     if executed:
         result["top1_success"] = top_ok / executed
+        if cfg.grasp_check:
+            result["top1_success_checked"] = top_gc / executed
     return result
 
 
@@ -248,8 +254,8 @@ def write_report(out: Path, report: dict[str, Any], plots: dict[str, Any]) -> No
         "",
         "| task | scenes | t err median [mm] | t mean | t p90 | rot err median [deg] | rot mean | rot p90 "
         "| realised t median [mm] | realised rot median [deg] | keypoint t median [mm] | keypoint rot median [deg] "
-        "| valid ratio | valid, checked order | top-1 success |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "| valid ratio | valid, checked order | top-1 success | top-1, checked order |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
 
     def fmt(x: Any, spec: str = ".1f") -> str:
@@ -263,12 +269,13 @@ def write_report(out: Path, report: dict[str, Any], plots: dict[str, Any]) -> No
         rt, rr = r.get("realised_t_mm", {}), r.get("realised_r_deg", {})
         kt, kr = r.get("keypoint_t_mm", {}), r.get("keypoint_r_deg", {})
         vr, top, vg = r.get("valid_ratio"), r.get("top1_success"), r.get("valid_ratio_checked")
+        top_gc = r.get("top1_success_checked")
         lines.append(
             f"| {task} | {r['scenes']} | {fmt(t.get('median'))} | {fmt(t.get('mean'))} | {fmt(t.get('p90'))} "
             f"| {fmt(rot.get('median'))} | {fmt(rot.get('mean'))} | {fmt(rot.get('p90'))} "
             f"| {fmt(rt.get('median'))} | {fmt(rr.get('median'))} | {fmt(kt.get('median'))} | {fmt(kr.get('median'))} "
             f"| {pct(vr)} | {pct(vg)} "
-            f"| {pct(top)} |"
+            f"| {pct(top)} | {pct(top_gc)} |"
         )
     lines += [
         "",
@@ -276,7 +283,8 @@ def write_report(out: Path, report: dict[str, Any], plots: dict[str, Any]) -> No
         "candidate's object motion applied to the true keypoint; keypoint = the last stage's predicted",
         "T_affordance against the true ones. Valid ratio: executed candidates passing the task's physics",
         "check, the first in the policy's rank order; checked order: the first in the order `comok predict`",
-        "writes them (grasp clearance on the cloud, then releases into another object last). ![errors](errors.png)",
+        "writes them (grasp clearance on the cloud, held objects moved through their o_env behind, releases",
+        "into another object last); top-1: the executed first candidate, in either order. ![errors](errors.png)",
         "",
     ]
     atomic_write_text(out / "actions.md", "\n".join(lines))
