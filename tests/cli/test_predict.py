@@ -35,7 +35,10 @@ def test_predict_writes_valid_chains(tmp_path: Path, capsys: pytest.CaptureFixtu
     cloud_file = tabletop().save_npz(tmp_path / "scene.npz")
     out = tmp_path / "chains.json"
     args = ["predict", "--cloud", str(cloud_file), "--task", "hang the mug on the rack", "--out", str(out)]
-    assert main([*args, "--candidates", "6", "--steps", "4", "--no-grasp-check", "--no-place-check", "--no-env-check"]) == 0
+    assert (
+        main([*args, "--candidates", "6", "--steps", "4", "--no-grasp-check", "--no-place-check", "--no-env-check"])
+        == 0
+    )
     chains = load_chains(out)
     assert len(chains) == 6 and [s.manipulated for s in chains.candidates[0].stages] == ["gripper", "mug"]
     assert [s.num_frames for s in chains.candidates[0].stages] == [2, 3]
