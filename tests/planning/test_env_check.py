@@ -211,9 +211,9 @@ def test_order_candidates_runs_the_env_check_unless_off() -> None:
     through, centred = thread((0.0, RING_RADIUS)), thread()
     on = order_candidates([through, centred], cloud, ENV, grasp_check=False, place_check=False)
     assert on.chains == [centred, through] and on.overlap is not None and on.overlap[0] == 0
-    assert on.tiers == [0, 1]
+    assert on.tiers == [(0, 0), (0, on.overlap[1])] and on.overlap[1] > 0
     off = order_candidates([through, centred], cloud, ENV, grasp_check=False, place_check=False, env_check=False)
-    assert off.chains == [through, centred] and off.overlap is None and off.tiers == [0, 0]
+    assert off.chains == [through, centred] and off.overlap is None and off.tiers == [(0, 0), (0, 0)]
 
 
 @pytest.mark.parametrize(

@@ -48,7 +48,7 @@ def register(sub: Any) -> None:
     a.add_argument(
         "--no-grasp-check",
         action="store_true",
-        help="dense tasks: skip the valid ratio in checked order (the order `comok predict` writes)",
+        help="skip the valid ratio and top-1 success in checked order (the order `comok predict` writes)",
     )
     a.add_argument("--out", metavar="DIR", help="report folder (default RUN/eval-<split>)")
     a.add_argument("--no-progress", action="store_true")

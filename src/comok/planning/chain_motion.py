@@ -207,18 +207,18 @@ def select_plan(
     config: MotionConfig | None = None,
     max_tries: int = 8,
     enough: int = 3,
-    tiers: Sequence[int] | None = None,
+    tiers: Sequence[tuple[int, ...]] | None = None,
 ) -> Selection:
     """Plan the candidates in ranked order (at most ``max_tries``, stopping once ``enough`` are
     feasible) and keep the feasible plan with the shortest joint path (the paper's rule). With
-    ``tiers`` (one per candidate, lower is better: the point-cloud checks' verdicts,
+    ``tiers`` (one per candidate, tuples, lower is better: the point-cloud checks' verdicts,
     :class:`comok.planning.ordering.Ordered`), the shortest path inside the best feasible tier."""
     if tiers is not None and len(tiers) != len(candidates):
         raise InvalidInputError(
             "tiers", f"{len(tiers)} tiers for {len(candidates)} candidates", "give one per candidate"
         )
     out = Selection(None, None)
-    best: tuple[int, float, int, ChainPlan] | None = None
+    best: tuple[tuple[int, ...], float, int, ChainPlan] | None = None
     for index, chain in enumerate(candidates[:max_tries]):
         out.tried += 1
         try:
@@ -227,7 +227,7 @@ def select_plan(
             out.failures.append((index, err))
             continue
         out.feasible += 1
-        key = (tiers[index] if tiers is not None else 0, plan.joint_length, index, plan)
+        key = (tuple(tiers[index]) if tiers is not None else (), plan.joint_length, index, plan)
         if best is None or key[:2] < best[:2]:
             best = key
         if out.feasible >= enough:

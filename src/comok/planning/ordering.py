@@ -21,14 +21,15 @@ class Ordered:
     """Attributes: chains in planning order; clearance [m], ``o_env`` overlap and blocked flags of
     those chains, None for a check that was off (clearance is that of the grasp-check order and
     overlap that of the env-check order, before the later checks reorder); tiers: per chain in
-    planning order, 0 when it passed the env and release checks, 1 when the env check demoted it, 2
-    for a blocked release, 3 for both (the selection compares path lengths inside the best tier)."""
+    planning order, ``(release blocked, o_env overlap beyond max_points)``, ``(0, 0)`` when it passed
+    both checks (the selection compares path lengths inside the best tier, so among demoted
+    candidates the least overlap still wins)."""
 
     chains: list[ActionChain]
     clearance: list[float] | None
     blocked: list[bool] | None
     overlap: list[int] | None = None
-    tiers: list[int] | None = None
+    tiers: list[tuple[int, int]] | None = None
 
 
 def order_candidates(
@@ -44,16 +45,17 @@ def order_candidates(
     through their ``o_env`` behind, then with blocked releases moved last; ``env[i]`` is stage
     ``i``'s ``o_env``."""
     ordered, clearance, blocked, overlap = list(chains), None, None, None
-    tier = {id(c): 0 for c in ordered}
+    excess = dict.fromkeys(map(id, ordered), 0)
+    is_blocked = dict.fromkeys(map(id, ordered), 0)
     if grasp_check:
         ordered, clearance = rank_by_grasp_check(ordered, cloud.points)
     if env_check:
         cfg = EnvCheckConfig()
         ordered, overlap = rank_by_env_check(ordered, cloud, env, cfg)
         for chain, n in zip(ordered, overlap, strict=True):
-            tier[id(chain)] += int(n > cfg.max_points)
+            excess[id(chain)] = n if n > cfg.max_points else 0
     if place_check:
         ordered, blocked = demote_blocked(ordered, cloud, env)
         for chain, b in zip(ordered, blocked, strict=True):
-            tier[id(chain)] += 2 * int(b)
-    return Ordered(ordered, clearance, blocked, overlap, [tier[id(c)] for c in ordered])
+            is_blocked[id(chain)] = int(b)
+    return Ordered(ordered, clearance, blocked, overlap, [(is_blocked[id(c)], excess[id(c)]) for c in ordered])
