@@ -12,11 +12,17 @@ yaw), :data:`PLACE_STANDOFF` above first.
 
 Definitions:
     tilt: the angle between the lip frame's z axis (the mug axis) and world up.
+    pour point: the lowest point of the rim circle (through the lip, about the mug axis) at that
+        instant, where the contents leave the mug: the lip itself when the mug is tilted towards
+        it, as the ground truth tilts it, another rim point when a chain tilts the mug another way.
     poured: at some instant while the gripper holds the mug, the tilt is at least
-        :data:`POUR_ANGLE` and the lip is over the opening, i.e. its horizontal distance to the
-        opening's centre is below the container's inner (rim) radius and it is between 0 and
+        :data:`POUR_ANGLE` and the pour point is over the opening, i.e. its horizontal distance to
+        the opening's centre is below the container's inner (rim) radius and it is between 0 and
         :data:`OVER_HEIGHT` above the rim plane. Past 90 degrees every point of the cavity lies
-        above the lip, so everything in the mug runs out over it.
+        above the pour point, so everything in the mug runs out over it. (Following the lip
+        itself instead failed chains that poured every drop into the container over another rim
+        point: held-out episodes 11, 13, 14 and 15 of ``benchmarks/bench_execution.py`` with the
+        fourth fine-tune, all 15 drops in the container each time.)
 
 The container is fixed to the table (it cannot slide or tip when hit). "Liquid" is
 :data:`NUM_DROPS` light frictionless spheres put in the mug at scene start (geom group 3, not
@@ -42,6 +48,7 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+from numpy.typing import NDArray
 
 from comok.action import ActionChain, Stage
 from comok.action.examples import rotation, translation
@@ -160,6 +167,20 @@ def tilt_of(T_w_aff: Pose) -> float:
     return math.acos(float(np.clip(T_w_aff[2, 2], -1.0, 1.0)))
 
 
+def pour_point(T_w_lip: Pose, T_mug_lip: Pose, T_w_mug: Pose) -> NDArray[np.float64]:
+    """The rim's lowest point ``(3,)`` [m, world]: on the circle about the mug axis (the mug
+    frame's z) through the lip ``T_mug_lip``; the lip itself when the mug is upright (every rim
+    point is equally low) or tilted towards it."""
+    axis = T_w_mug[:3, 2]
+    centre = T_w_mug[:3, :3] @ np.array([0.0, 0.0, T_mug_lip[2, 3]]) + T_w_mug[:3, 3]
+    down = np.array([0.0, 0.0, -1.0]) - axis * -axis[2]  # world down, projected onto the rim plane
+    norm = float(np.linalg.norm(down))
+    if norm < 1e-6:
+        return np.asarray(T_w_lip[:3, 3], np.float64)
+    point: NDArray[np.float64] = centre + math.hypot(T_mug_lip[0, 3], T_mug_lip[1, 3]) * down / norm
+    return point
+
+
 def lip_over_opening(p_w_lip: Any, T_w_opening: Pose, radius: float) -> bool:
     """The lip point ``(3,)`` [m] is over the opening: inside ``radius`` [m] of its centre
     horizontally and between 0 and :data:`OVER_HEIGHT` above the rim plane."""
@@ -171,8 +192,9 @@ def lip_over_opening(p_w_lip: Any, T_w_opening: Pose, radius: float) -> bool:
 class PourMonitor:
     """Watches the world while it steps and records whether (and how) the mug poured.
 
-    ``T_mug_lip`` is the lip frame in the mug frame; ``T_w_opening`` the container opening;
-    ``radius`` its inner radius [m]. ``held()`` says whether the mug is in the gripper now.
+    ``T_mug_lip`` is the lip frame in the mug frame (its rim circle gives the pour point,
+    :func:`pour_point`); ``T_w_opening`` the container opening; ``radius`` its inner radius [m].
+    ``held()`` says whether the mug is in the gripper now. Offsets are the pour point's.
     """
 
     world: World
@@ -206,11 +228,13 @@ class PourMonitor:
 
     def observe(self, dt: float = 0.0) -> None:
         """Sample the mug's lip now; ``dt`` [s] is the time since the last sample."""
-        T_w_lip = self.world.pose(MUG) @ self.T_mug_lip
+        T_w_mug = self.world.pose(MUG)
+        T_w_lip = T_w_mug @ self.T_mug_lip
         tilt = tilt_of(T_w_lip)
-        d = T_w_lip[:3, 3] - self.T_w_opening[:3, 3]
+        p = pour_point(T_w_lip, self.T_mug_lip, T_w_mug)
+        d = p - self.T_w_opening[:3, 3]
         offset, in_band = math.hypot(d[0], d[1]), 0.0 <= d[2] <= OVER_HEIGHT
-        over, tilted = lip_over_opening(T_w_lip[:3, 3], self.T_w_opening, self.radius), tilt >= POUR_ANGLE
+        over, tilted = lip_over_opening(p, self.T_w_opening, self.radius), tilt >= POUR_ANGLE
         if not (over or (tilted and in_band)) or (self.held is not None and not self.held()):
             return
         if over:
@@ -347,7 +371,8 @@ def check_success(scene: TaskScene, executor: FloatingExecutor | None = None) ->
         elif math.isfinite(monitor.min_offset_tilted):
             why = f"lip at least {monitor.min_offset_tilted * 100:.1f} cm off the opening's centre while tilted"
         else:
-            why = "the held mug was never tilted past the pouring angle nor had its lip over the container"
+            why = "the held mug was never tilted past the pouring angle nor had its rim over the container"
+        figures["drops_in_container"] = float(drops_in_container(scene))
         return CheckResult(False, f"did not pour: {why}", figures)
     w.step(int(SETTLE / w.model.opt.timestep))
     T_w_bottom = w.pose(MUG) @ w.objects[MUG].frame("bottom")[0]
