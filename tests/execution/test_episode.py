@@ -67,9 +67,9 @@ def test_the_best_check_tier_wins_over_a_shorter_path() -> None:
     q0 = arm.current_joints()
     plain = select_plan(arm, ik, chains, q0)
     assert plain.feasible == 3 and plain.index is not None
-    worse = [(0, 0) if i != plain.index else (0, 1) for i in range(3)]  # demote the shortest path's candidate
+    worse = [(0, 0, 0) if i != plain.index else (0, 0, 1) for i in range(3)]  # demote the shortest path's candidate
     tiered = select_plan(arm, ik, chains, q0, tiers=worse)
-    assert tiered.index is not None and tiered.index != plain.index and worse[tiered.index] == (0, 0)
+    assert tiered.index is not None and tiered.index != plain.index and worse[tiered.index] == (0, 0, 0)
     with pytest.raises(InvalidInputError, match="tiers"):
         select_plan(arm, ik, chains, q0, tiers=[(0, 0)])
 

@@ -20,6 +20,7 @@ from comok.geometry.numpy_api import random_se3, so3_log
 from comok.planning.env_check import (
     EnvCheckConfig,
     env_overlaps,
+    env_tier,
     free_end_line,
     interpolate,
     rank_by_env_check,
@@ -74,10 +75,15 @@ def move(frames: list[np.ndarray]) -> ActionChain:
 ENV = (None, "stick")
 
 
+def tight(chains: list[ActionChain], cloud: PointCloud, env: tuple[str | None, ...] = ENV) -> list[int]:
+    """The overlaps at the check's margin (without the room to spare)."""
+    return [n for n, _ in env_overlaps(chains, cloud, env)]
+
+
 def test_threaded_on_the_axis_is_clear_and_off_it_overlaps() -> None:
     cloud = scene()
     centred, grazing, through = thread(), thread((0.0, 0.012)), thread((0.0, RING_RADIUS))
-    overlaps = env_overlaps([centred, grazing, through], cloud, ENV)
+    overlaps = tight([centred, grazing, through], cloud)
     assert overlaps[0] == 0
     assert 0 < overlaps[1] < overlaps[2]  # centre 12 mm off: the bar 2 mm from the stick; 20 mm: through it
 
@@ -88,13 +94,23 @@ def test_ranking_moves_overlapping_candidates_behind_least_first_and_keeps_order
     ordered, overlap = rank_by_env_check([through, clear_a, grazing, clear_b], cloud, ENV)
     assert ordered[:2] == [clear_a, clear_b]
     assert ordered[2:] == [grazing, through]
-    assert overlap[:2] == [0, 0] and 0 < overlap[2] < overlap[3]
+    assert overlap[:2] == [(0, 0), (0, 0)] and 0 < overlap[2][0] < overlap[3][0]
+
+
+def test_clear_with_room_to_spare_goes_first() -> None:
+    """Centre 7 mm off the axis: the bar 7 mm from the stick, clear at 5 mm but not at 8 mm."""
+    cloud = scene()
+    near, centred = thread((0.0, 0.007)), thread()
+    ordered, overlap = rank_by_env_check([near, centred], cloud, ENV)
+    assert ordered == [centred, near]
+    assert overlap[0] == (0, 0) and overlap[1][0] == 0 and overlap[1][1] > 0
+    assert [env_tier(o, EnvCheckConfig()) for o in overlap] == [(0, 0), (0, 1)]
 
 
 def test_max_points_tolerates_a_few_points_and_keeps_their_order() -> None:
     cloud = scene()
     grazing, centred = thread((0.0, 0.012)), thread()
-    n = env_overlaps([grazing], cloud, ENV)[0]
+    n = max(env_overlaps([grazing], cloud, ENV)[0])
     ordered, _ = rank_by_env_check([grazing, centred], cloud, ENV, EnvCheckConfig(max_points=n))
     assert ordered == [grazing, centred]
 
@@ -103,9 +119,9 @@ def test_the_move_between_two_clear_frames_is_swept() -> None:
     """Both frames are clear of the wall, the straight move between them crosses it."""
     cloud = scene()
     across = move([translation(0.3, -0.1, 0.2), translation(0.5, -0.1, 0.2)])
-    assert env_overlaps([across], cloud, (None, "wall"))[0] > 0
+    assert tight([across], cloud, (None, "wall"))[0] > 0
     beside = move([translation(0.3, -0.1, 0.2), translation(0.3, 0.05, 0.2)])
-    assert env_overlaps([beside], cloud, (None, "wall"))[0] == 0
+    assert tight([beside], cloud, (None, "wall"))[0] == 0
 
 
 def test_poses_are_close_enough_for_the_margin() -> None:
@@ -176,7 +192,7 @@ def test_a_rope_end_along_the_slot_is_clear_and_turned_across_it_is_not() -> Non
     cloud = clamp_scene()
     env = (None, "clamp")
     along, reversed_, turned, low = insert(0.0), insert(math.pi), insert(math.radians(40)), insert(0.0, dz=-0.004)
-    overlaps = env_overlaps([along, reversed_, turned, low], cloud, env)
+    overlaps = tight([along, reversed_, turned, low], cloud, env)
     assert overlaps[0] == 0
     assert overlaps[1] == 0  # pointing away from the clamp: the free end stays outside it
     assert overlaps[2] > 0  # the free end comes down on a jaw
@@ -199,21 +215,21 @@ def test_support_and_unlabelled_clouds_are_not_checked() -> None:
     cloud = scene()
     through = thread((0.0, RING_RADIUS))
     on_table = move([translation(0.3, -0.2, 0.1), translation(0.3, -0.2, 0.02)])  # the ring's bottom onto the table
-    assert env_overlaps([on_table], cloud, (None, "table")) == [0]
+    assert env_overlaps([on_table], cloud, (None, "table")) == [(0, 0)]
     bare = PointCloud(cloud.points)
-    assert env_overlaps([through], bare, ENV) == [0]
-    assert env_overlaps([through], cloud, (None, None)) == [0]
-    assert env_overlaps([through], cloud, (None,)) == [0]  # fewer env entries than stages
+    assert env_overlaps([through], bare, ENV) == [(0, 0)]
+    assert env_overlaps([through], cloud, (None, None)) == [(0, 0)]
+    assert env_overlaps([through], cloud, (None,)) == [(0, 0)]  # fewer env entries than stages
 
 
 def test_order_candidates_runs_the_env_check_unless_off() -> None:
     cloud = scene()
     through, centred = thread((0.0, RING_RADIUS)), thread()
     on = order_candidates([through, centred], cloud, ENV, grasp_check=False, place_check=False)
-    assert on.chains == [centred, through] and on.overlap is not None and on.overlap[0] == 0
-    assert on.tiers == [(0, 0), (0, on.overlap[1])] and on.overlap[1] > 0
+    assert on.chains == [centred, through] and on.overlap is not None and on.overlap[0] == (0, 0)
+    assert on.tiers == [(0, 0, 0), (0, on.overlap[1][0], 1)] and on.overlap[1][0] > 0
     off = order_candidates([through, centred], cloud, ENV, grasp_check=False, place_check=False, env_check=False)
-    assert off.chains == [through, centred] and off.overlap is None and off.tiers == [(0, 0), (0, 0)]
+    assert off.chains == [through, centred] and off.overlap is None and off.tiers == [(0, 0, 0), (0, 0, 0)]
 
 
 @pytest.mark.parametrize(
@@ -242,5 +258,5 @@ def test_counts_do_not_grow_with_the_sensor_density() -> None:
         cloud.names,
     )
     through = thread((0.0, RING_RADIUS))
-    sparse_n, dense_n = env_overlaps([through], cloud, ENV)[0], env_overlaps([through], dense, ENV)[0]
+    sparse_n, dense_n = tight([through], cloud)[0], tight([through], dense)[0]
     assert 0 < sparse_n <= dense_n < 2 * sparse_n

@@ -57,7 +57,7 @@ def run(args: argparse.Namespace) -> int:
     if ordered.clearance is not None:
         checked = f"; grasp check: {sum(c > -math.inf for c in ordered.clearance)} clear"
     if ordered.overlap is not None:
-        checked += f"; env check: {sum(n > 0 for n in ordered.overlap)} through their o_env"
+        checked += f"; env check: {sum(n > 0 for n, _ in ordered.overlap)} through their o_env"
     if ordered.blocked is not None:
         checked += f"; release check: {sum(ordered.blocked)} blocked"
     t_policy = time.perf_counter()

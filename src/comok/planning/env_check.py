@@ -27,7 +27,8 @@ first candidate in the checked order hangs the mug and inserts the rope far more
 policy's first.
 
 :func:`rank_by_env_check` moves the candidates with more than ``max_points`` overlapping points
-behind the others, least overlap first, keeping the given order inside each part. It needs
+behind the others, least overlap first, and among the clear ones puts those clear by ``room`` more
+first, keeping the given order inside each tier. It needs
 instance labels for the held object and the ``o_env`` (a cloud without them leaves every
 candidate unchecked, overlap 0) and a cloud without the robot's own points.
 """
@@ -46,7 +47,7 @@ from numpy.typing import NDArray
 from comok.action import ActionChain, Stage
 from comok.errors import InvalidInputError
 from comok.geometry.numpy_api import inverse, so3_exp, so3_log
-from comok.planning.place_check import near_count
+from comok.planning.place_check import nearest_sq
 
 Pose = NDArray[np.float64]
 
@@ -54,14 +55,17 @@ Pose = NDArray[np.float64]
 @dataclass(frozen=True)
 class EnvCheckConfig:
     """Attributes: margin [m] the moved object keeps from its ``o_env``; line_margin [m] a rope's
-    free-end centre line keeps; free_end: shortest and longest free end [m] of a rope's line; max_points of the
-    ``o_env`` allowed within it (a candidate with more is demoted); step [m]: largest travel of any
-    object point between two checked poses; max_poses per move between two frames; voxel [m]: both
-    point sets are first thinned to one point per cube of this size, so that counts (and
-    ``max_points``) mean the same for any sensor's density, and the check stays fast on dense clouds."""
+    free-end centre line keeps; room [m]: a candidate also clear at the margin plus this has room
+    to spare and goes ahead of those clear only at the margin; free_end: shortest and longest free
+    end [m] of a rope's line; max_points of the ``o_env`` allowed within the margin (a candidate
+    with more is demoted); step [m]: largest travel of any object point between two checked poses;
+    max_poses per move between two frames; voxel [m]: both point sets are first thinned to one
+    point per cube of this size, so that counts (and ``max_points``) mean the same for any
+    sensor's density, and the check stays fast on dense clouds."""
 
     margin: float = 0.005
     line_margin: float = 0.003
+    room: float = 0.003
     free_end: tuple[float, float] = (0.01, 0.06)
     max_points: int = 0
     step: float = 0.005
@@ -69,7 +73,7 @@ class EnvCheckConfig:
     voxel: float = 0.0025
 
     def __post_init__(self) -> None:
-        for name in ("margin", "line_margin", "step", "voxel"):
+        for name in ("margin", "line_margin", "room", "step", "voxel"):
             value = getattr(self, name)
             if not 0 < value <= 0.05:
                 raise InvalidInputError(name, f"must be in (0, 0.05] m, got {value!r}")
@@ -136,9 +140,9 @@ def free_end_line(stage: Stage, rope: NDArray[np.float64], cfg: EnvCheckConfig) 
 
 def env_overlaps(
     chains: Sequence[ActionChain], cloud: Any, env: Sequence[str | None], cfg: EnvCheckConfig | None = None
-) -> list[int]:
-    """Per chain: the most ``o_env`` points within ``margin`` of the moved object at any checked
-    pose (0 where no stage can be checked). ``cloud`` is a labelled
+) -> list[tuple[int, int]]:
+    """Per chain: the most ``o_env`` points within the margin of the moved object at any checked
+    pose, and within the margin plus ``room`` (0, 0 where no stage can be checked). ``cloud`` is a labelled
     :class:`~comok.sensors.PointCloud` without the robot; ``env[i]`` the ``o_env`` of stage ``i``.
     Support-surface points (:func:`comok.policy.observation.support_mask`) never count: setting an
     object down on the table touches it by design, and the release check covers placing."""
@@ -159,7 +163,7 @@ def env_overlaps(
 
     out = []
     for chain in chains:
-        worst = 0
+        worst, worst_wide = 0, 0
         for i, stage in enumerate(chain.stages):
             env_name = env[i] if i < len(env) else None
             if stage.is_gripper or env_name is None or env_name not in names or stage.manipulated not in names:
@@ -170,18 +174,28 @@ def env_overlaps(
             margin = cfg.margin
             if stage.deformable:
                 own, margin = free_end_line(stage, own, cfg), cfg.line_margin
+            wide = margin + cfg.room
             for M in stage_poses(stage, own, cfg):
-                worst = max(worst, near_count(own @ M[:3, :3].T + M[:3, 3], others, margin))
-        out.append(worst)
+                d2 = nearest_sq(own @ M[:3, :3].T + M[:3, 3], others, wide)
+                worst = max(worst, int((d2 <= margin * margin).sum()))
+                worst_wide = max(worst_wide, int((d2 <= wide * wide).sum()))
+        out.append((worst, worst_wide))
     return out
+
+
+def env_tier(overlap: tuple[int, int], cfg: EnvCheckConfig) -> tuple[int, int]:
+    """``(overlap beyond max_points, 0 with room to spare else 1)``: lower is better."""
+    tight, wide = overlap
+    return (tight if tight > cfg.max_points else 0, int(wide > cfg.max_points))
 
 
 def rank_by_env_check(
     chains: Sequence[ActionChain], cloud: Any, env: Sequence[str | None], cfg: EnvCheckConfig | None = None
-) -> tuple[list[ActionChain], list[int]]:
-    """``chains`` with those overlapping their ``o_env`` by more than ``max_points`` moved behind the
-    others (least overlap first), each part keeping its order; and the reordered chains' overlaps."""
+) -> tuple[list[ActionChain], list[tuple[int, int]]]:
+    """``chains`` ordered by :func:`env_tier`: those overlapping their ``o_env`` by more than
+    ``max_points`` behind the others (least overlap first), those with room to spare ahead of the
+    rest of the clear ones, each tier keeping its order; and the reordered chains' overlaps."""
     cfg = cfg or EnvCheckConfig()
     overlap = env_overlaps(chains, cloud, env, cfg)
-    order = sorted(range(len(chains)), key=lambda i: overlap[i] if overlap[i] > cfg.max_points else 0)  # stable
+    order = sorted(range(len(chains)), key=lambda i: env_tier(overlap[i], cfg))  # stable
     return [chains[i] for i in order], [overlap[i] for i in order]

@@ -11,7 +11,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from comok.action import ActionChain
-from comok.planning.env_check import EnvCheckConfig, rank_by_env_check
+from comok.planning.env_check import EnvCheckConfig, env_tier, rank_by_env_check
 from comok.planning.grasp_check import rank_by_grasp_check
 from comok.planning.place_check import demote_blocked
 
@@ -21,15 +21,15 @@ class Ordered:
     """Attributes: chains in planning order; clearance [m], ``o_env`` overlap and blocked flags of
     those chains, None for a check that was off (clearance is that of the grasp-check order and
     overlap that of the env-check order, before the later checks reorder); tiers: per chain in
-    planning order, ``(release blocked, o_env overlap beyond max_points)``, ``(0, 0)`` when it passed
-    both checks (the selection compares path lengths inside the best tier, so among demoted
-    candidates the least overlap still wins)."""
+    planning order, ``(release blocked, o_env overlap beyond max_points, no room to spare)``
+    (:func:`comok.planning.env_check.env_tier`), ``(0, 0, 0)`` at best; the selection compares
+    path lengths inside the best tier, so among demoted candidates the least overlap still wins."""
 
     chains: list[ActionChain]
     clearance: list[float] | None
     blocked: list[bool] | None
-    overlap: list[int] | None = None
-    tiers: list[tuple[int, int]] | None = None
+    overlap: list[tuple[int, int]] | None = None
+    tiers: list[tuple[int, int, int]] | None = None
 
 
 def order_candidates(
@@ -45,7 +45,7 @@ def order_candidates(
     through their ``o_env`` behind, then with blocked releases moved last; ``env[i]`` is stage
     ``i``'s ``o_env``."""
     ordered, clearance, blocked, overlap = list(chains), None, None, None
-    excess = dict.fromkeys(map(id, ordered), 0)
+    env_tiers = dict.fromkeys(map(id, ordered), (0, 0))
     is_blocked = dict.fromkeys(map(id, ordered), 0)
     if grasp_check:
         ordered, clearance = rank_by_grasp_check(ordered, cloud.points)
@@ -53,9 +53,9 @@ def order_candidates(
         cfg = EnvCheckConfig()
         ordered, overlap = rank_by_env_check(ordered, cloud, env, cfg)
         for chain, n in zip(ordered, overlap, strict=True):
-            excess[id(chain)] = n if n > cfg.max_points else 0
+            env_tiers[id(chain)] = env_tier(n, cfg)
     if place_check:
         ordered, blocked = demote_blocked(ordered, cloud, env)
         for chain, b in zip(ordered, blocked, strict=True):
             is_blocked[id(chain)] = int(b)
-    return Ordered(ordered, clearance, blocked, overlap, [(is_blocked[id(c)], excess[id(c)]) for c in ordered])
+    return Ordered(ordered, clearance, blocked, overlap, [(is_blocked[id(c)], *env_tiers[id(c)]) for c in ordered])

@@ -52,9 +52,16 @@ def near_count(a: NDArray[np.float64], b: NDArray[np.float64], radius: float) ->
 
 def near_mask(a: NDArray[np.float64], b: NDArray[np.float64], radius: float) -> NDArray[np.bool_]:
     """Which points of ``b (M, 3)`` lie within ``radius`` of some point of ``a (N, 3)``."""
-    mask = np.zeros(len(b), bool)
+    mask: NDArray[np.bool_] = nearest_sq(a, b, radius) <= radius * radius
+    return mask
+
+
+def nearest_sq(a: NDArray[np.float64], b: NDArray[np.float64], radius: float) -> NDArray[np.float64]:
+    """Per point of ``b (M, 3)``: the squared distance [m^2] to the nearest point of ``a (N, 3)``,
+    computed where it can be within ``radius`` (inside ``a``'s box grown by it), else inf."""
+    out = np.full(len(b), np.inf)
     if len(a) == 0 or len(b) == 0:
-        return mask
+        return out
     lo, hi = a.min(0) - radius, a.max(0) + radius
     box = np.flatnonzero(np.all((b >= lo) & (b <= hi), axis=1))  # only points near the object's box can count
     chunk = max(1, 2_000_000 // len(a))  # about 16 MB of distances at a time
@@ -63,8 +70,8 @@ def near_mask(a: NDArray[np.float64], b: NDArray[np.float64], radius: float) -> 
         rows = box[start : start + chunk]
         part = b[rows]
         d2 = (part * part).sum(1)[:, None] + a2[None, :] - 2.0 * part @ a.T  # (chunk, N)
-        mask[rows] = d2.min(1) <= radius * radius
-    return mask
+        out[rows] = d2.min(1)
+    return out
 
 
 @dataclass
