@@ -67,3 +67,22 @@ def test_dense_task_valid_ratios_in_both_orders(tmp_path: Path) -> None:
     for key in ("valid_ratio", "valid_ratio_checked", "top1_success", "top1_success_checked"):
         assert task[key] in (0.0, 1 / 3, 2 / 3, 1.0), (key, task[key])
     assert "valid, checked order" in (tmp_path / "eval" / "actions.md").read_text()
+
+
+@pytest.mark.slow
+def test_sparse_task_top1_in_both_orders(tmp_path: Path) -> None:
+    """The shipped model on one generated held-out mug scene: errors for every candidate, and the
+    executed first candidate in the policy's order and in the checked order."""
+    from comok.cli.main import main
+    from comok.policy.checkpoint import load_default_policy
+    from comok.policy.evaluate import EvalConfig, evaluate_actions
+
+    data = tmp_path / "data"
+    assert main(["generate", "--task", "mug_on_rack", "--split", "heldout", "--num", "1", "--out", str(data),
+                 "--workers", "1", "--no-progress"]) == 0  # fmt: skip
+    cfg = EvalConfig(scenes=1, candidates=8, check=3, steps=4)
+    report = evaluate_actions(load_default_policy(), data, tmp_path / "eval", cfg, progress=False)
+    task = report["tasks"]["mug_on_rack"]
+    assert len(task["raw"]["t_mm"]) == 8 and task["t_mm"]["median"] >= 0.0
+    assert task["top1_success"] in (0.0, 1.0) and task["top1_success_checked"] in (0.0, 1.0)
+    assert "top-1, checked order" in (tmp_path / "eval" / "actions.md").read_text()

@@ -52,8 +52,8 @@ class EpisodeConfig:
         steps: Sampler steps.
         eta: The sampler's share of fresh noise per step (:class:`~comok.policy.sampler.SamplerConfig`).
         max_tries: Candidates planned at most (ranked order).
-        enough: Stop planning once this many are feasible; the shortest joint path among them wins
-            (among those the env and release checks passed, when any did).
+        enough: Stop planning once this many are feasible; the shortest joint path among them wins,
+            compared inside the best tier of the cloud checks (:class:`~comok.planning.ordering.Ordered`).
         grasp_check: Plan the policy's candidates in the order of their grasps' clearance on the
             observed cloud (:mod:`comok.planning.grasp_check`; its time counts as planning);
             off: in the policy's order.
