@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -50,19 +51,26 @@ def test_observed_cloud_leaves_out_the_robot() -> None:
     assert [cloud.names[i] for i in cloud.instance[:2]] == ["mug", "table"] and cloud.instance[2] == -1
 
 
-@pytest.mark.slow
-def test_dense_task_valid_ratios_in_both_orders(tmp_path: Path) -> None:
-    """The shipped model on one generated held-out grasp scene: both valid ratios are reported."""
+def evaluate_one(tmp_path: Path, task: str) -> dict[str, Any]:
+    """The shipped model evaluated on one generated held-out scene of ``task`` (8 candidates, 4
+    steps, 3 executed): the task's report entry."""
     from comok.cli.main import main
     from comok.policy.checkpoint import load_default_policy
     from comok.policy.evaluate import EvalConfig, evaluate_actions
 
     data = tmp_path / "data"
-    assert main(["generate", "--task", "grasp", "--split", "heldout", "--num", "1", "--out", str(data),
+    assert main(["generate", "--task", task, "--split", "heldout", "--num", "1", "--out", str(data),
                  "--workers", "1", "--no-progress"]) == 0  # fmt: skip
     cfg = EvalConfig(scenes=1, candidates=8, check=3, steps=4)
     report = evaluate_actions(load_default_policy(), data, tmp_path / "eval", cfg, progress=False)
-    task = report["tasks"]["grasp"]
+    entry: dict[str, Any] = report["tasks"][task]
+    return entry
+
+
+@pytest.mark.slow
+def test_dense_task_valid_ratios_in_both_orders(tmp_path: Path) -> None:
+    """One held-out grasp scene: both valid ratios are reported."""
+    task = evaluate_one(tmp_path, "grasp")
     assert task["checked"] == 3
     for key in ("valid_ratio", "valid_ratio_checked", "top1_success", "top1_success_checked"):
         assert task[key] in (0.0, 1 / 3, 2 / 3, 1.0), (key, task[key])
@@ -71,18 +79,9 @@ def test_dense_task_valid_ratios_in_both_orders(tmp_path: Path) -> None:
 
 @pytest.mark.slow
 def test_sparse_task_top1_in_both_orders(tmp_path: Path) -> None:
-    """The shipped model on one generated held-out mug scene: errors for every candidate, and the
-    executed first candidate in the policy's order and in the checked order."""
-    from comok.cli.main import main
-    from comok.policy.checkpoint import load_default_policy
-    from comok.policy.evaluate import EvalConfig, evaluate_actions
-
-    data = tmp_path / "data"
-    assert main(["generate", "--task", "mug_on_rack", "--split", "heldout", "--num", "1", "--out", str(data),
-                 "--workers", "1", "--no-progress"]) == 0  # fmt: skip
-    cfg = EvalConfig(scenes=1, candidates=8, check=3, steps=4)
-    report = evaluate_actions(load_default_policy(), data, tmp_path / "eval", cfg, progress=False)
-    task = report["tasks"]["mug_on_rack"]
+    """One held-out mug scene: errors for every candidate, and the executed first candidate in
+    the policy's order and in the checked order."""
+    task = evaluate_one(tmp_path, "mug_on_rack")
     assert len(task["raw"]["t_mm"]) == 8 and task["t_mm"]["median"] >= 0.0
     assert task["top1_success"] in (0.0, 1.0) and task["top1_success_checked"] in (0.0, 1.0)
     assert "top-1, checked order" in (tmp_path / "eval" / "actions.md").read_text()
