@@ -3,7 +3,7 @@ task, each the full loop with the arm (:func:`comok.execution.episode.run_episod
 
 Run: ``.venv/bin/python benchmarks/bench_execution.py [--episodes 50] [--source policy|expert]
 [--tasks ...] [--model DIR] [--eta E] [--enough K] [--no-grasp-check]
-[--no-place-check] [--no-env-check] [--closed-loop]``.
+[--no-place-check] [--no-env-check] [--closed-loop] [--regions labels|grounding]``.
 
 Per task: success rate, the failure taxonomy (no candidate planned: ``unreachable`` /
 ``in_collision`` / ``no_path``; executed but the check failed: ``grasp_slip`` when a held object
@@ -30,7 +30,7 @@ from typing import Any
 
 from tqdm import tqdm
 
-from comok.execution.episode import OUTCOMES, TIMING_KEYS, EpisodeConfig, run_episode
+from comok.execution.episode import OUTCOMES, REGION_SOURCES, TIMING_KEYS, EpisodeConfig, run_episode
 from comok.fileio import atomic_write_text
 from comok.tasks import TASK_NAMES
 
@@ -143,6 +143,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--no-place-check", action="store_true", help="do not demote candidates with a blocked release")
     ap.add_argument("--no-env-check", action="store_true", help="do not demote candidates moving through their o_env")
     ap.add_argument("--closed-loop", action="store_true", help="look again at a held object before its stage")
+    ap.add_argument(
+        "--regions", choices=REGION_SOURCES, default="labels", help="stage regions from labels or grounding"
+    )
     ap.add_argument("--fresh", action="store_true", help="ignore the episodes already recorded")
     ap.add_argument("--out", type=Path, default=RESULTS)
     args = ap.parse_args(argv)
@@ -156,6 +159,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         grasp_check=not args.no_grasp_check,
         place_check=not args.no_place_check,
         env_check=not args.no_env_check,
+        regions=args.regions,
         closed_loop=args.closed_loop,
     )
     policy = None
@@ -197,6 +201,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             "grasp_check": cfg.grasp_check,
             "place_check": cfg.place_check,
             "env_check": cfg.env_check,
+            "regions": cfg.regions,
             "closed_loop": cfg.closed_loop,
         },
         "machine": f"{platform.machine()}, {platform.processor() or 'cpu'}",

@@ -143,3 +143,30 @@ def test_two_mugs_give_two_region_hypotheses() -> None:
     assert len(chains) == 6
     grasp_x = sorted(float(c.stages[0].T_action_seq[-1, 0, 3]) for c in chains)
     assert grasp_x[-1] - grasp_x[0] > 0.1  # candidates on both mugs
+
+
+def test_grounded_regions_label_the_cloud_for_the_checks() -> None:
+    """One mug: ``predict_cloud`` hands back the policy's resampled cloud labelled with the grounded
+    regions (what the env and release checks read); two mugs: nothing, each candidate has its own."""
+    from comok.policy.grounding_train import default_grounder
+    from comok.policy.observation import region_cloud
+    from comok.policy.predict import predict_cloud
+    from comok.policy.sampler import SamplerConfig
+
+    grounder = default_grounder()
+    policy = load_default_policy()
+    plan = SentencePlanner(texts=policy.texts).plan("hang the mug on the rack")
+    cloud, _ = _unlabelled_sim_cloud()
+    batch, resampled = batch_from_cloud(cloud, plan, 3, 3, seed=0, grounder=grounder)
+    labelled = region_cloud(batch, resampled, plan)
+    assert set(labelled.names) == {"mug", "rack"} and len(labelled) == len(resampled)
+    assert np.array_equal(labelled.mask("mug"), batch["manipulated_mask"][0, 1].numpy())  # stage 2 moves the mug
+    rack = batch["env_mask"][0, 1].numpy() & ~labelled.mask("mug")
+    assert np.array_equal(labelled.mask("rack"), rack) and rack.any()
+    regions: list[PointCloud] = []
+    predict_cloud(policy, cloud, plan, SamplerConfig(num_candidates=2, steps=2), 0, grounder, regions)
+    assert len(regions) == 1 and np.array_equal(regions[0].instance, labelled.instance)
+    two, _ = _unlabelled_sim_cloud(second_mug=True)
+    regions = []
+    predict_cloud(policy, two, plan, SamplerConfig(num_candidates=2, steps=2), 0, grounder, regions)
+    assert regions == []

@@ -260,3 +260,14 @@ def test_counts_do_not_grow_with_the_sensor_density() -> None:
     through = thread((0.0, RING_RADIUS))
     sparse_n, dense_n = tight([through], cloud)[0], tight([through], dense)[0]
     assert 0 < sparse_n <= dense_n < 2 * sparse_n
+
+
+def test_order_candidates_reads_the_labels_of_the_labelled_cloud_when_given() -> None:
+    """An unlabelled cloud for the grasp check, the grounded regions for the env check."""
+    cloud = scene()
+    bare = PointCloud(cloud.points)
+    through, centred = thread((0.0, RING_RADIUS)), thread()
+    unchecked = order_candidates([through, centred], bare, ENV, grasp_check=False, place_check=False)
+    assert unchecked.chains == [through, centred]
+    checked = order_candidates([through, centred], bare, ENV, grasp_check=False, place_check=False, labelled=cloud)
+    assert checked.chains == [centred, through]

@@ -3,7 +3,8 @@ robot's own planner. Runs the task planner, the region masks (from the cloud's l
 then orders the candidates by the point-cloud grasp check (:mod:`comok.planning.grasp_check`),
 moves those whose held object passes through its ``o_env`` behind (:mod:`comok.planning.env_check`)
 and those whose release puts the object into another object behind the rest
-(:mod:`comok.planning.place_check`; both need labelled clouds). The cloud should not hold the robot's own points."""
+(:mod:`comok.planning.place_check`; both read the cloud's labels, or the grounded regions). The
+cloud should not hold the robot's own points."""
 
 from __future__ import annotations
 
@@ -48,10 +49,12 @@ def run(args: argparse.Namespace) -> int:
     grounder = default_grounder(args.grounding)
     t_plan = time.perf_counter()
     sampler = SamplerConfig(num_candidates=args.candidates, steps=args.steps)
-    chains = predict_cloud(policy, cloud, plan, sampler, args.seed, grounder)
+    regions: list[Any] = []
+    chains = predict_cloud(policy, cloud, plan, sampler, args.seed, grounder, regions)
     env = [stage.env for stage in plan.stages]
+    labelled = regions[0] if regions else None  # the grounded regions, for the env and release checks
     ordered = order_candidates(
-        chains, cloud, env, not args.no_grasp_check, not args.no_place_check, not args.no_env_check
+        chains, cloud, env, not args.no_grasp_check, not args.no_place_check, not args.no_env_check, labelled
     )
     chains, checked = ordered.chains, ""
     if ordered.clearance is not None:

@@ -66,7 +66,9 @@ class EpisodeConfig:
             by default: it did not raise the success rates measured so far (``docs/motion.md``).
         regions: Where the stage regions come from: ``"labels"`` (the simulator's instance labels)
             or ``"grounding"`` (the learned grounding model on a cloud stripped of object labels,
-            as a real sensor gives it; the robot's own points are still removed first).
+            as a real sensor gives it; the robot's own points are still removed first). With
+            grounding, the env and release checks read the grounded regions (one instance per
+            region; with several they see no labels).
         motion: Motion generation settings.
     """
 
@@ -175,11 +177,13 @@ def run_episode(
     assert robot is not None and scene.gripper is not None
     if cfg.source == "policy":
         try:
-            chains, cloud, env = _policy_candidates(scene, sentence or scene.task_text, cfg, policy, timings, start)
+            chains, cloud, env, labelled = _policy_candidates(
+                scene, sentence or scene.task_text, cfg, policy, timings, start
+            )
         except ComokError as err:
             return EpisodeResult(task, seed, "perception_failed", str(err), timings)
     else:
-        chains, cloud, env = _expert_candidates(task, seed, cfg.split), None, []
+        chains, cloud, env, labelled = _expert_candidates(task, seed, cfg.split), None, [], None
         timings["sampling"] = time.perf_counter() - start
     result = EpisodeResult(task, seed, "no_path", "", timings, chains, cloud=cloud)
 
@@ -187,7 +191,7 @@ def run_episode(
     observed = cloud.without_robot() if cloud is not None else None
     tiers = None
     if observed is not None:
-        ordered = order_candidates(chains, observed, env, cfg.grasp_check, cfg.place_check, cfg.env_check)
+        ordered = order_candidates(chains, observed, env, cfg.grasp_check, cfg.place_check, cfg.env_check, labelled)
         chains, tiers = ordered.chains, ordered.tiers
         result.candidates = chains
     arm = ArmScene(scene.world, robot, scene.gripper)
@@ -296,8 +300,9 @@ def execute_closed_loop(
 
 def _policy_candidates(
     scene: Any, sentence: str, cfg: EpisodeConfig, policy: Any, timings: dict[str, float], start: float
-) -> tuple[list[ActionChain], Any, list[str | None]]:
-    """The policy's candidates, the observed cloud and the plan's o_env per stage."""
+) -> tuple[list[ActionChain], Any, list[str | None], Any]:
+    """The policy's candidates, the observed cloud, the plan's o_env per stage and, with grounded
+    regions, the cloud labelled with them for the checks (None otherwise)."""
     from comok.planning.task_planner import SentencePlanner
     from comok.policy.checkpoint import load_default_policy
     from comok.policy.grounding_train import default_grounder
@@ -317,9 +322,11 @@ def _policy_candidates(
     t = time.perf_counter()
     timings["perception"] = t - start
     sampler = SamplerConfig(num_candidates=cfg.candidates, steps=cfg.steps, eta=cfg.eta)
-    chains = predict_cloud(policy, cloud, plan, sampler, scene.seed, grounder)
+    regions: list[Any] = []
+    chains = predict_cloud(policy, cloud, plan, sampler, scene.seed, grounder, regions)
     timings["sampling"] = time.perf_counter() - t
-    return chains, cloud, [stage.env for stage in plan.stages]
+    labelled = regions[0] if grounder is not None and regions else None
+    return chains, cloud, [stage.env for stage in plan.stages], labelled
 
 
 def _expert_candidates(task: str, seed: int, split: str) -> list[ActionChain]:

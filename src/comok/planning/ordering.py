@@ -39,11 +39,15 @@ def order_candidates(
     grasp_check: bool = True,
     place_check: bool = True,
     env_check: bool = True,
+    labelled: Any = None,
 ) -> Ordered:
     """``chains`` (the policy's ranking) reordered by the grasp check on ``cloud`` (a
     :class:`~comok.sensors.PointCloud` without the robot's points), then with held objects moved
     through their ``o_env`` behind, then with blocked releases moved last; ``env[i]`` is stage
-    ``i``'s ``o_env``."""
+    ``i``'s ``o_env``. The last two read instance labels: those of ``labelled`` when given (the
+    grounded regions of an unlabelled cloud, :func:`comok.policy.observation.region_cloud`), else
+    ``cloud``'s."""
+    labels = cloud if labelled is None else labelled
     ordered, clearance, blocked, overlap = list(chains), None, None, None
     env_tiers = dict.fromkeys(map(id, ordered), (0, 0))
     is_blocked = dict.fromkeys(map(id, ordered), 0)
@@ -51,11 +55,11 @@ def order_candidates(
         ordered, clearance = rank_by_grasp_check(ordered, cloud.points)
     if env_check:
         cfg = EnvCheckConfig()
-        ordered, overlap = rank_by_env_check(ordered, cloud, env, cfg)
+        ordered, overlap = rank_by_env_check(ordered, labels, env, cfg)
         for chain, n in zip(ordered, overlap, strict=True):
             env_tiers[id(chain)] = env_tier(n, cfg)
     if place_check:
-        ordered, blocked = demote_blocked(ordered, cloud, env)
+        ordered, blocked = demote_blocked(ordered, labels, env)
         for chain, b in zip(ordered, blocked, strict=True):
             is_blocked[id(chain)] = int(b)
     return Ordered(ordered, clearance, blocked, overlap, [(is_blocked[id(c)], *env_tiers[id(c)]) for c in ordered])

@@ -126,6 +126,28 @@ def batch_from_cloud(
     return batch, cloud
 
 
+def region_cloud(batch: dict[str, Any], cloud: PointCloud, plan: Plan) -> PointCloud:
+    """The resampled ``cloud`` of :func:`batch_from_cloud` labelled with the batch's stage regions:
+    a point in a stage's o_manipulated or o_env mask gets that object's name (o_manipulated first,
+    earlier stages first), other points keep their label or none. This is what the point-cloud
+    checks (:mod:`comok.planning.env_check`, :mod:`comok.planning.place_check`) read when the
+    regions came from the grounding model instead of labels."""
+    names = list(cloud.names)
+    instance = cloud.instance.copy()
+    free = instance < 0
+    for role, key in ((0, keys.MANIPULATED_MASK), (1, keys.ENV_MASK)):
+        masks = batch[key][0].numpy()
+        for s, stage in enumerate(plan.stages):
+            name = stage.manipulated if role == 0 else stage.env
+            if name is None or name == GRIPPER or name in cloud.names:
+                continue
+            if name not in names:
+                names.append(name)
+            hit = masks[s] & free
+            instance[hit], free[hit] = names.index(name), False
+    return PointCloud(cloud.points, instance, tuple(names), cloud.rgb)
+
+
 def _queries(cloud: PointCloud, plan: Plan) -> list[tuple[int, int, str]]:
     """``(stage, role, text)`` of every region whose object has no label in ``cloud``."""
     out = []

@@ -104,21 +104,30 @@ def predict_cloud(
     sampler: SamplerConfig | None = None,
     seed: int = 0,
     grounder: Any = None,
+    regions: list[Any] | None = None,
 ) -> list[ActionChain]:
     """Candidate chains for a user's cloud (:class:`~comok.sensors.PointCloud`, world frame) and a
     :class:`~comok.planning.task_planner.Plan`, best first.
 
     Regions come from the cloud's labels, or from ``grounder`` for objects the cloud does not
     label. When the grounding finds several instances (two mugs), each region hypothesis gets its
-    own candidates (the sampler's count each) and all are ranked together.
+    own candidates (the sampler's count each) and all are ranked together. A ``regions`` list
+    receives the policy's resampled cloud labelled with the regions it used
+    (:func:`comok.policy.observation.region_cloud`, for the point-cloud checks) when the grounding
+    gave some of them and found one instance each; otherwise it stays empty (a labelled cloud is
+    its own; with several hypotheses each candidate has its own regions).
     """
-    from comok.policy.observation import batch_from_cloud, hypothesis_count
+    from comok.policy.observation import batch_from_cloud, hypothesis_count, region_cloud
 
     cfg = policy.model.cfg
     manipulated = [s.manipulated for s in plan.stages]
     chains: list[ActionChain] = []
-    batch, _ = batch_from_cloud(cloud, plan, cfg.s_max, cfg.k_max, seed=seed, grounder=grounder)
-    for k in range(hypothesis_count(batch)):
+    batch, resampled = batch_from_cloud(cloud, plan, cfg.s_max, cfg.k_max, seed=seed, grounder=grounder)
+    hypotheses = hypothesis_count(batch)
+    named = [n for s in plan.stages for n in (s.manipulated, s.env) if n is not None and n != GRIPPER]
+    if regions is not None and grounder is not None and hypotheses == 1 and set(named) - set(cloud.names):
+        regions.append(region_cloud(batch, resampled, plan))
+    for k in range(hypotheses):
         if k > 0:
             batch, _ = batch_from_cloud(cloud, plan, cfg.s_max, cfg.k_max, seed=seed, grounder=grounder, hypothesis=k)
         generator = torch.Generator().manual_seed(seed + 1000 * k)
