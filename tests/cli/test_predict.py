@@ -170,3 +170,19 @@ def test_grounded_regions_label_the_cloud_for_the_checks() -> None:
     regions = []
     predict_cloud(policy, two, plan, SamplerConfig(num_candidates=2, steps=2), 0, grounder, regions)
     assert regions == []
+
+
+def test_an_unlabelled_table_is_the_support_plane() -> None:
+    """A placement plan on a cloud that labels the object but not the table: the table region is
+    the support plane found geometrically (the grounding model is not asked for it)."""
+    cloud = tabletop()
+    names = ("unused", "box", "rack")  # the blobs: a box and a rack; the table's points unlabelled
+    cloud = PointCloud(cloud.points, np.where(cloud.instance == 0, -1, cloud.instance), names)
+    policy = load_default_policy()
+    plan = SentencePlanner(texts=policy.texts).plan("place the box stably on the table", objects=("box",))
+    assert plan.stages[-1].env == "table"
+    batch, resampled = batch_from_cloud(cloud, plan, 3, 3, num_points=2048)
+    env = batch["env_mask"][0, len(plan.stages) - 1].numpy()
+    assert np.array_equal(env, support_mask(resampled)) and env.any()
+    blobs = resampled.instance >= 1
+    assert env[~blobs].mean() > 0.95 and env[blobs].mean() < 0.2  # the table, hardly the box or rack

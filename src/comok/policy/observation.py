@@ -80,7 +80,8 @@ def batch_from_cloud(
 
     A stage region whose object has no label in the cloud comes from ``grounder`` (a
     :class:`~comok.policy.grounding_train.Grounder`) when one is given: its ``hypothesis``-th
-    instance (largest first; see :func:`region_hypotheses`)."""
+    instance (largest first; see :func:`region_hypotheses`). An unlabelled ``table`` is the
+    support plane (:func:`support_mask`), with or without a grounder."""
     if len(cloud) == 0:
         raise InvalidInputError("points", "the cloud is empty", "check the depth sensor and the workspace crop")
     keep = np.array([not n.startswith(GRIPPER) for n in cloud.names], bool)
@@ -104,7 +105,12 @@ def batch_from_cloud(
     for s, stage in enumerate(plan.stages):
         for masks, name, role in ((man, stage.manipulated, 0), (env, stage.env, 1)):
             where = f"stage {s + 1} o_{'manipulated' if role == 0 else 'env'}"
-            masks[s] = learned[(s, role)] if (s, role) in learned else region(cloud, name, where)
+            if (s, role) in learned:
+                masks[s] = learned[(s, role)]
+            elif name == SUPPORT and name not in cloud.names:  # an unlabelled table: the support plane
+                masks[s] = support_mask(cloud)
+            else:
+                masks[s] = region(cloud, name, where)
         frame_mask[s, : stage.frames] = True
         is_gripper[s], deformable[s], texts[s] = stage.manipulated == GRIPPER, stage.deformable, stage.text
     batch = {
@@ -149,11 +155,12 @@ def region_cloud(batch: dict[str, Any], cloud: PointCloud, plan: Plan) -> PointC
 
 
 def _queries(cloud: PointCloud, plan: Plan) -> list[tuple[int, int, str]]:
-    """``(stage, role, text)`` of every region whose object has no label in ``cloud``."""
+    """``(stage, role, text)`` of every region whose object has no label in ``cloud`` (an unlabelled
+    support surface is found geometrically instead: :func:`support_mask`)."""
     out = []
     for s, stage in enumerate(plan.stages):
         for role, name in ((0, stage.manipulated), (1, stage.env)):
-            if name is not None and name != GRIPPER and name not in cloud.names:
+            if name is not None and name not in (GRIPPER, SUPPORT) and name not in cloud.names:
                 out.append((s, role, stage.text))
     return out
 
