@@ -149,16 +149,16 @@ def test_pour_point_is_the_rims_lowest_point() -> None:
     T_mug_lip = np.eye(4)
     T_mug_lip[:3, 3] = (-0.04, 0.0, 0.1)  # rim radius 4 cm, 10 cm up
     upright = np.eye(4)
-    assert np.allclose(pour.pour_point(upright @ T_mug_lip, T_mug_lip, upright), T_mug_lip[:3, 3])
+    assert np.allclose(pour.pour_point(T_mug_lip, upright), T_mug_lip[:3, 3])
     for angle, yaw in ((math.radians(110), 0.0), (math.radians(60), 2.0), (math.radians(130), -2.5)):
         T_w_mug = rotation((0, 0, 1), yaw) @ rotation((0, 1, 0), angle)
-        p = pour.pour_point(T_w_mug @ T_mug_lip, T_mug_lip, T_w_mug)
+        p = pour.pour_point(T_mug_lip, T_w_mug)
         a = np.linspace(0, 2 * math.pi, 720, endpoint=False)
         rim = np.stack([0.04 * np.cos(a), 0.04 * np.sin(a), np.full_like(a, 0.1), np.ones_like(a)], 1) @ T_w_mug.T
         assert p[2] == pytest.approx(rim[:, 2].min(), abs=1e-5)
         assert np.linalg.norm(rim[:, :3] - p, axis=1).min() < 2e-4  # on the rim
     towards = rotation((0, 1, 0), -math.radians(110))  # z tips towards -x: towards the lip
-    assert np.allclose(pour.pour_point(towards @ T_mug_lip, T_mug_lip, towards), (towards @ T_mug_lip)[:3, 3])
+    assert np.allclose(pour.pour_point(T_mug_lip, towards), (towards @ T_mug_lip)[:3, 3])
 
 
 def test_pouring_over_another_rim_point_pours(truths: dict[int, list[ActionChain]]) -> None:

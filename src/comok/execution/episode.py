@@ -325,8 +325,7 @@ def _policy_candidates(
     regions: list[Any] = []
     chains = predict_cloud(policy, cloud, plan, sampler, scene.seed, grounder, regions)
     timings["sampling"] = time.perf_counter() - t
-    labelled = regions[0] if grounder is not None and regions else None
-    return chains, cloud, [stage.env for stage in plan.stages], labelled
+    return chains, cloud, [stage.env for stage in plan.stages], regions[0] if regions else None
 
 
 def _expert_candidates(task: str, seed: int, split: str) -> list[ActionChain]:

@@ -154,7 +154,7 @@ def region_cloud(batch: dict[str, Any], cloud: PointCloud, plan: Plan) -> PointC
     return PointCloud(cloud.points, instance, tuple(names), cloud.rgb)
 
 
-def _queries(cloud: PointCloud, plan: Plan) -> list[tuple[int, int, str]]:
+def unlabelled_regions(cloud: PointCloud, plan: Plan) -> list[tuple[int, int, str]]:
     """``(stage, role, text)`` of every region whose object has no label in ``cloud`` (an unlabelled
     support surface is found geometrically instead: :func:`support_mask`)."""
     out = []
@@ -170,7 +170,7 @@ def _learned_regions(
 ) -> tuple[dict[tuple[int, int], NDArray[np.bool_]], int]:
     """The grounded masks of the unlabelled regions (instance ``hypothesis`` of each), and the most
     instances found for any of them (1 when nothing is grounded)."""
-    queries = _queries(cloud, plan)
+    queries = unlabelled_regions(cloud, plan)
     if grounder is None or not queries:
         return {}, 1
     found = grounder.instances(points_norm, scale, [(text, role) for _, role, text in queries])
@@ -196,7 +196,7 @@ def hypothesis_count(batch: dict[str, Any], limit: int = 3) -> int:
 def region_hypotheses(cloud: PointCloud, plan: Plan, grounder: Any, num_points: int = DEFAULT_POINTS,
                       seed: int = 0, limit: int = 3) -> int:  # fmt: skip
     """:func:`hypothesis_count` of the cloud's batch; 1 when every region is labelled."""
-    if grounder is None or not _queries(cloud, plan):
+    if grounder is None or not unlabelled_regions(cloud, plan):
         return 1
     frames = max(s.frames for s in plan.stages)
     batch, _ = batch_from_cloud(cloud, plan, len(plan.stages), frames, num_points, seed, grounder)

@@ -117,15 +117,14 @@ def predict_cloud(
     gave some of them and found one instance each; otherwise it stays empty (a labelled cloud is
     its own; with several hypotheses each candidate has its own regions).
     """
-    from comok.policy.observation import batch_from_cloud, hypothesis_count, region_cloud
+    from comok.policy.observation import batch_from_cloud, hypothesis_count, region_cloud, unlabelled_regions
 
     cfg = policy.model.cfg
     manipulated = [s.manipulated for s in plan.stages]
     chains: list[ActionChain] = []
     batch, resampled = batch_from_cloud(cloud, plan, cfg.s_max, cfg.k_max, seed=seed, grounder=grounder)
     hypotheses = hypothesis_count(batch)
-    named = [n for s in plan.stages for n in (s.manipulated, s.env) if n is not None and n != GRIPPER]
-    if regions is not None and grounder is not None and hypotheses == 1 and set(named) - set(cloud.names):
+    if regions is not None and grounder is not None and hypotheses == 1 and unlabelled_regions(cloud, plan):
         regions.append(region_cloud(batch, resampled, plan))
     for k in range(hypotheses):
         if k > 0:

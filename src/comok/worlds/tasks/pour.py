@@ -167,16 +167,17 @@ def tilt_of(T_w_aff: Pose) -> float:
     return math.acos(float(np.clip(T_w_aff[2, 2], -1.0, 1.0)))
 
 
-def pour_point(T_w_lip: Pose, T_mug_lip: Pose, T_w_mug: Pose) -> NDArray[np.float64]:
+def pour_point(T_mug_lip: Pose, T_w_mug: Pose) -> NDArray[np.float64]:
     """The rim's lowest point ``(3,)`` [m, world]: on the circle about the mug axis (the mug
     frame's z) through the lip ``T_mug_lip``; the lip itself when the mug is upright (every rim
     point is equally low) or tilted towards it."""
     axis = T_w_mug[:3, 2]
     centre = T_w_mug[:3, :3] @ np.array([0.0, 0.0, T_mug_lip[2, 3]]) + T_w_mug[:3, 3]
-    down = np.array([0.0, 0.0, -1.0]) - axis * -axis[2]  # world down, projected onto the rim plane
+    down = np.array([0.0, 0.0, -1.0]) + axis[2] * axis  # world down, projected onto the rim plane
     norm = float(np.linalg.norm(down))
     if norm < 1e-6:
-        return np.asarray(T_w_lip[:3, 3], np.float64)
+        lip: NDArray[np.float64] = (T_w_mug @ T_mug_lip)[:3, 3]
+        return lip
     point: NDArray[np.float64] = centre + math.hypot(T_mug_lip[0, 3], T_mug_lip[1, 3]) * down / norm
     return point
 
@@ -231,7 +232,7 @@ class PourMonitor:
         T_w_mug = self.world.pose(MUG)
         T_w_lip = T_w_mug @ self.T_mug_lip
         tilt = tilt_of(T_w_lip)
-        p = pour_point(T_w_lip, self.T_mug_lip, T_w_mug)
+        p = pour_point(self.T_mug_lip, T_w_mug)
         d = p - self.T_w_opening[:3, 3]
         offset, in_band = math.hypot(d[0], d[1]), 0.0 <= d[2] <= OVER_HEIGHT
         over, tilted = lip_over_opening(p, self.T_w_opening, self.radius), tilt >= POUR_ANGLE
