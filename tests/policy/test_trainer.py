@@ -11,6 +11,7 @@ from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 
@@ -201,3 +202,62 @@ def test_configs_in_the_repository_load(name: str) -> None:
     cfg = load_run_config(Path(__file__).parents[2] / "configs" / name)  # validates every section
     assert cfg.policy.pose_fourier == name.startswith("finetune")  # what docs/policy.md says of them
     assert (cfg.train.affordance_weight > 1) == (name == "finetune_keypoint.json")
+
+
+def test_denoising_report_of_a_run(
+    runs: Runs, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from comok.cli.main import main
+    from comok.data.loader import ComokDataset, LoaderConfig
+    from comok.policy.denoising_report import COMPONENTS, denoising_errors, slot_names
+
+    monkeypatch.setattr(text_module, "_MODEL", FakeSentenceModel())
+    policy = load_policy(runs.whole)
+    dataset = ComokDataset(runs.data, LoaderConfig(splits=("train",), augment=None, s_max=TINY.s_max))
+    # a network that outputs the zero vector scores 1 per component at small levels: the target is the noise
+    monkeypatch.setattr(policy.model, "denoise", lambda memory, T, s: torch.zeros(*T.shape[:3], 6))
+    errors, real = denoising_errors(policy, dataset, list(range(8)), levels=(0.01,), draws=64, seed=3)
+    assert errors.shape == (1, TINY.num_pose_tokens, 6)
+    assert real.tolist() == [False, True, True, False, True, True, True, True, False, False, False, False]
+    assert bool((abs(errors[0, real] - 1.0) < 0.25).all()), errors[0, real]
+    assert bool(np.isnan(errors[0, ~real]).all())
+    monkeypatch.undo()
+    monkeypatch.setattr(text_module, "_MODEL", FakeSentenceModel())
+    # the command: a table per task with the real slots, the JSON and the plot
+    out = tmp_path / "denoising"
+    code = main(
+        [
+            "eval",
+            "denoising",
+            "--checkpoint",
+            str(runs.whole),
+            "--data",
+            str(runs.data),
+            "--split",
+            "train",
+            "--scenes",
+            "4",
+            "--levels",
+            "0.05",
+            "0.5",
+            "--draws",
+            "2",
+            "--out",
+            str(out),
+        ]
+    )
+    assert code == 0
+    report = json.loads((out / "denoising.json").read_text())
+    entry = report["tasks"]["mug_on_rack"]
+    names = slot_names(TINY.s_max, TINY.k_max)
+    assert entry["scenes"] == 4 and entry["slots"] == [names[i] for i in (1, 2, 4, 5, 6, 7)]
+    figures = [v for by_level in entry["errors"].values() for comp in by_level.values() for v in comp.values()]
+    assert len(figures) == 6 * 2 * len(COMPONENTS) and all(math.isfinite(v) and v >= 0 for v in figures)
+    assert "| s1 frame 2 | 0.5 |" in (out / "denoising.md").read_text() and (out / "denoising.png").stat().st_size > 0
+    # bad input: a clear message, not a trace
+    base = ["eval", "denoising", "--checkpoint", str(runs.whole), "--data", str(runs.data), "--split", "train"]
+    capsys.readouterr()
+    assert main([*base, "--levels", "0", "--out", str(out)]) != 0
+    assert "levels: must be in (0, 1]" in capsys.readouterr().err
+    assert main([*base, "--tasks", "pour", "--out", str(out)]) != 0
+    assert "tasks present: ['mug_on_rack']" in capsys.readouterr().err

@@ -53,6 +53,21 @@ def register(sub: Any) -> None:
     a.add_argument("--out", metavar="DIR", help="report folder (default RUN/eval-<split>)")
     a.add_argument("--no-progress", action="store_true")
     a.set_defaults(run=run_eval)
+    d = esub.add_parser(
+        "denoising", help="denoising error per pose slot, component and noise level (what the model has learnt)"
+    )
+    d.add_argument("--checkpoint", required=True, metavar="RUN", help="run folder, model folder or checkpoint")
+    d.add_argument("--data", nargs="+", required=True, metavar="DIR", help="dataset folder(s) holding the split")
+    d.add_argument("--split", default="heldout", choices=("train", "heldout"))
+    d.add_argument("--tasks", nargs="+", choices=TASK_NAMES, help="default: every task in the data")
+    d.add_argument("--scenes", type=int, default=32, help="scenes per task (default 32)")
+    d.add_argument(
+        "--levels", nargs="+", type=float, default=None, help="noise levels s in (0, 1] (default 0.01 0.03 0.1 0.3)"
+    )
+    d.add_argument("--draws", type=int, default=8, help="noise draws per scene and level (default 8)")
+    d.add_argument("--seed", type=int, default=0)
+    d.add_argument("--out", metavar="DIR", help="report folder (default RUN/denoising-<split>)")
+    d.set_defaults(run=run_eval_denoising)
 
 
 def run_train(args: argparse.Namespace) -> int:
@@ -113,4 +128,17 @@ def run_eval(args: argparse.Namespace) -> int:
     report = evaluate_actions(policy, args.data, out, cfg, args.split, args.tasks, progress=not args.no_progress)
     print((out / "actions.md").read_text("utf-8"))
     print(json.dumps({t: {k: v for k, v in r.items() if k != "raw"} for t, r in report["tasks"].items()}, indent=1))
+    return 0
+
+
+def run_eval_denoising(args: argparse.Namespace) -> int:
+    from comok.policy.checkpoint import load_policy
+    from comok.policy.denoising_report import LEVELS, evaluate_denoising
+
+    policy = load_policy(args.checkpoint)
+    out = Path(args.out) if args.out else Path(args.checkpoint) / f"denoising-{args.split}"
+    evaluate_denoising(
+        policy, args.data, out, args.split, args.tasks, args.scenes, tuple(args.levels or LEVELS), args.draws, args.seed
+    )
+    print((out / "denoising.md").read_text("utf-8"))
     return 0

@@ -1,0 +1,204 @@
+"""Where a model has learnt and where not: the denoising error per pose slot, component and noise
+level (``comok eval denoising``).
+
+For each scene of a task the ground-truth chain (the one the loader draws) is noised ``draws``
+times at each level ``s`` of ``levels`` (:func:`comok.policy.diffusion.add_noise`) and the
+network's denoising vector is compared with the target: the mean squared error per real pose slot
+and per component ``(t_x, t_y, t_z, r_x, r_y, r_z)``; translations in the world frame, rotations
+about the noisy pose's own axes (``r_z``: about its z, the yaw of a frame whose z is up).
+
+How to read it: at small levels the target of every component is a standard normal draw (the
+noise itself), so predicting nothing scores 1. A component whose clean value the scene decides
+scores near 0 once learnt. 0.5 is what a network scores that does not read the scene for that
+component but averages two slots sharing the same clean value (the two frames of a stage that
+keep one rotation): their independent noises half cancel. Two modes of the clean value (a slot
+direction and its reverse) do not raise the error at small levels, where the noisy pose is near
+one of them.
+
+Writes ``denoising.md`` (one table per task), ``denoising.json`` (every figure) and
+``denoising.png`` (the tables as heat maps).
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from numpy.typing import NDArray
+
+from comok.data.loader import ComokDataset, LoaderConfig, collate
+from comok.errors import InvalidInputError
+from comok.fileio import atomic_write_bytes, atomic_write_text
+from comok.policy.checkpoint import LoadedPolicy
+from comok.policy.diffusion import NoiseSchedule, add_noise
+from comok.policy.model import pose_valid
+from comok.policy.objective import inputs_from_batch, target_poses
+
+LEVELS = (0.01, 0.03, 0.1, 0.3)
+COMPONENTS = ("t_x", "t_y", "t_z", "r_x", "r_y", "r_z")
+BATCH = 8  # scenes per network call
+
+
+def slot_names(s_max: int, k_max: int) -> list[str]:
+    """Names of the pose slots ``(L,)``: ``"s0 affordance"``, ``"s0 frame 0"``, ..."""
+    return [f"s{s} affordance" if j == 0 else f"s{s} frame {j - 1}" for s in range(s_max) for j in range(1 + k_max)]
+
+
+@torch.no_grad()
+def denoising_errors(
+    policy: LoadedPolicy,
+    dataset: ComokDataset,
+    indices: Sequence[int],
+    levels: Sequence[float] = LEVELS,
+    draws: int = 8,
+    seed: int = 0,
+) -> tuple[NDArray[np.float64], NDArray[np.bool_]]:
+    """Mean squared error ``(len(levels), L, 6)`` of the denoising vector over the scenes
+    ``indices`` and ``draws`` noise draws each, and the slots real in any of them ``(L,)``.
+    Slots real in only some scenes are averaged over those."""
+    if not indices:
+        raise InvalidInputError("indices", "no scenes to evaluate", "pass at least one sample index")
+    if draws < 1:
+        raise InvalidInputError("draws", f"must be >= 1, got {draws}")
+    model = policy.model.eval()
+    cfg = model.cfg
+    schedule = NoiseSchedule(s_min=cfg.s_min)
+    gen = torch.Generator().manual_seed(seed)
+    L = cfg.num_pose_tokens
+    total = np.zeros((len(levels), L, 6))
+    count = np.zeros(L)
+    for start in range(0, len(indices), BATCH):
+        batch = collate([dataset[i] for i in indices[start : start + BATCH]])
+        x = inputs_from_batch(batch, policy.texts)
+        T0 = target_poses(batch)
+        B = T0.shape[0]
+        valid = pose_valid(cfg, x.stage_mask, x.frame_mask, x.is_gripper).numpy()  # (B, L)
+        memory = model.encode(x)
+        for a, level in enumerate(levels):
+            s = torch.full((B, draws), float(level))
+            T_s, target = add_noise(
+                T0[:, None].expand(B, draws, L, 4, 4), s[..., None].expand(B, draws, L), schedule, gen
+            )
+            err = ((model.denoise(memory, T_s, s) - target) ** 2).mean(1).numpy()  # (B, L, 6)
+            total[a] += (err * valid[..., None]).sum(0)
+        count += valid.sum(0)
+    real = count > 0
+    out = np.where(real[None, :, None], total / np.maximum(count, 1)[None, :, None], np.nan)
+    return out, real
+
+
+def task_report(
+    policy: LoadedPolicy, dataset: ComokDataset, task: str, scenes: int, levels: Sequence[float], draws: int, seed: int
+) -> dict[str, Any]:
+    indices = [i for i in range(len(dataset)) if dataset.meta(i)["task"] == task][:scenes]
+    errors, real = denoising_errors(policy, dataset, indices, levels, draws, seed)
+    names = slot_names(policy.model.cfg.s_max, policy.model.cfg.k_max)
+    slots = [int(i) for i in np.flatnonzero(real)]
+    return {
+        "scenes": len(indices),
+        "slots": [names[i] for i in slots],
+        "errors": {
+            names[i]: {
+                f"{lv:g}": dict(zip(COMPONENTS, errors[a, i].tolist(), strict=True)) for a, lv in enumerate(levels)
+            }
+            for i in slots
+        },
+    }
+
+
+def markdown(report: dict[str, Any]) -> str:
+    lines = [
+        "# Denoising error per pose slot, component and noise level",
+        "",
+        f"checkpoint `{report['checkpoint']}` (step {report['step']}), split {report['split']}, seed {report['seed']}, "
+        f"{report['draws']} noise draws per scene and level, commit `{report['commit']}`.",
+        "",
+        "Mean squared error of the normalised denoising vector: 1 = nothing learnt (the target is the",
+        "noise), 0 = exact; 0.5 = two slots sharing a clean value averaged without reading the scene.",
+        "Translations in the world frame, rotations about the noisy pose's own axes.",
+    ]
+    for task, entry in report["tasks"].items():
+        lines += ["", f"## {task} ({entry['scenes']} scenes)", "", "| slot | level | " + " | ".join(COMPONENTS) + " |"]
+        lines.append("|---|---|" + "---|" * len(COMPONENTS))
+        for slot, by_level in entry["errors"].items():
+            for level, comp in by_level.items():
+                lines.append(f"| {slot} | {level} | " + " | ".join(f"{comp[c]:.2f}" for c in COMPONENTS) + " |")
+    lines += ["", "![denoising](denoising.png)", ""]
+    return "\n".join(lines)
+
+
+def plot(report: dict[str, Any], path: Path) -> None:
+    import io
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    tasks = list(report["tasks"].items())
+    rows_max = max(sum(len(v) for v in entry["errors"].values()) for _, entry in tasks)
+    fig, axes = plt.subplots(
+        1, len(tasks), figsize=(4.0 * len(tasks) + 1.0, 0.16 * rows_max + 1.5), squeeze=False, layout="constrained"
+    )
+    for ax, (task, entry) in zip(axes[0], tasks, strict=True):
+        rows, labels = [], []
+        for slot, by_level in entry["errors"].items():
+            for level, comp in by_level.items():
+                rows.append([comp[c] for c in COMPONENTS])
+                labels.append(f"{slot} @ {level}")
+        image = ax.imshow(np.asarray(rows), vmin=0.0, vmax=1.0, cmap="viridis", aspect="auto")
+        ax.set_xticks(range(len(COMPONENTS)), COMPONENTS)
+        ax.set_yticks(range(len(labels)), labels, fontsize=6)
+        ax.set_title(task)
+    fig.colorbar(image, ax=axes[0].tolist(), shrink=0.5, label="mean squared error (1: nothing learnt)")
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=110)
+    plt.close(fig)
+    atomic_write_bytes(path, buf.getvalue())
+
+
+def evaluate_denoising(
+    policy: LoadedPolicy,
+    data: str | Path | Sequence[str | Path],
+    out: str | Path,
+    split: str = "heldout",
+    tasks: Sequence[str] | None = None,
+    scenes: int = 32,
+    levels: Sequence[float] = LEVELS,
+    draws: int = 8,
+    seed: int = 0,
+) -> dict[str, Any]:
+    """The report of the module docstring for ``split`` samples of ``data``, written into ``out``."""
+    from comok.policy.evaluate import git_commit
+
+    if not levels or any(not 0 < lv <= 1 for lv in levels):
+        raise InvalidInputError("levels", f"must be in (0, 1], got {list(levels)}")
+    if scenes < 1:
+        raise InvalidInputError("scenes", f"must be >= 1, got {scenes}")
+    dataset = ComokDataset(data, LoaderConfig(splits=(split,), augment=None, s_max=policy.model.cfg.s_max))
+    if len(dataset) == 0:
+        raise InvalidInputError(str(data), f"no {split} samples with labels", "generate them with `comok generate`")
+    present = sorted({dataset.meta(i)["task"] for i in range(len(dataset))})
+    missing = sorted(set(tasks or ()) - set(present))
+    if missing:
+        raise InvalidInputError("tasks", f"{missing} have no {split} samples in {data}", f"tasks present: {present}")
+    report: dict[str, Any] = {
+        "checkpoint": str(policy.path),
+        "step": policy.config.get("step"),
+        "split": split,
+        "seed": seed,
+        "draws": draws,
+        "levels": list(levels),
+        "commit": git_commit(),
+        "tasks": {t: task_report(policy, dataset, t, scenes, levels, draws, seed) for t in (tasks or present)},
+    }
+    folder = Path(out)
+    folder.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(folder / "denoising.json", json.dumps(report, indent=1))
+    atomic_write_text(folder / "denoising.md", markdown(report))
+    plot(report, folder / "denoising.png")
+    return report
