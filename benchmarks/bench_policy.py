@@ -101,7 +101,7 @@ def main() -> None:
     T0 = torch.eye(4).expand(args.batch, cfg.num_pose_tokens, 4, 4).clone()
     T0[..., :3, 3] = torch.randn(args.batch, cfg.num_pose_tokens, 3, generator=gen) * 0.3
     opt = torch.optim.AdamW(model.parameters(), lr=1e-4)
-    schedule = NoiseSchedule(s_min=cfg.s_min)
+    schedule = NoiseSchedule.for_policy(cfg)
     times = []
     for _ in range(args.train_steps + 2):
         t = time.perf_counter()

@@ -57,14 +57,18 @@ def test_levels_and_validation() -> None:
         sample(lambda T, s: torch.zeros(*T.shape[:-2], 6), (2,), SCHEDULE, eta=2.0)
 
 
-def test_exact_denoiser_of_one_pose_converges_onto_it() -> None:
+@pytest.mark.parametrize("power", [1.0, 0.5])
+def test_exact_denoiser_of_one_pose_converges_onto_it(power: float) -> None:
+    """Also with the rotation annealed at its own rate (``rotation_power``)."""
     target = modes()[0]
+    schedule = NoiseSchedule(rotation_power=power)
+    assert torch.allclose(schedule.sigmas(torch.tensor(0.04))[1], torch.tensor(math.pi * 0.04**power))
 
     def exact(T: torch.Tensor, s: torch.Tensor) -> torch.Tensor:
-        return normalise(tangent_between(T, target.expand_as(T)), s, SCHEDULE)
+        return normalise(tangent_between(T, target.expand_as(T)), s, schedule)
 
     for eta in (0.0, 0.5, 1.0):
-        out = sample(exact, (32,), SCHEDULE, steps=8, eta=eta, generator=torch.Generator().manual_seed(2))
+        out = sample(exact, (32,), schedule, steps=8, eta=eta, generator=torch.Generator().manual_seed(2))
         assert float(se3.translation_distance(out, target).max()) < 1e-5
         assert float(se3.rotation_distance(out, target).max()) < 1e-4
 

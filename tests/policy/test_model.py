@@ -10,7 +10,7 @@ import torch
 from comok.errors import InvalidInputError
 from comok.geometry import se3
 from comok.policy.config import PolicyConfig
-from comok.policy.model import ComokPolicy, PolicyInputs, pack_poses, pose_valid, unpack_poses
+from comok.policy.model import ComokPolicy, PolicyInputs, denoising_vector, pack_poses, pose_valid, unpack_poses
 from tests.policy.synthetic import PADDED_SLOTS, REAL_SLOTS, TINY, random_inputs, randomise_output_layer
 
 B, N = 2, 3
@@ -173,4 +173,29 @@ def test_policy_config_validation() -> None:
         PolicyConfig(groups_all=0)
     with pytest.raises(InvalidInputError, match="valid keys"):
         PolicyConfig.from_dict({"widht": 3})
+    for power in (0.0, 1.5, float("nan")):
+        with pytest.raises(InvalidInputError, match="rotation_power"):
+            PolicyConfig(rotation_power=power)
     assert PolicyConfig.from_dict(TINY.to_dict()) == TINY
+
+
+@pytest.mark.parametrize("power", [1.0, 0.5])
+def test_denoising_vector_uses_the_schedules_rotation_noise(power: float) -> None:
+    """Outputs naming the clean rotation give the schedule's normalised step back to it."""
+    from comok.geometry.so3 import rotmat_to_rot6d, so3_log
+    from comok.policy.diffusion import NoiseSchedule, normalise, tangent_between
+
+    gen = torch.Generator().manual_seed(4)
+    T_s = se3.random_se3(3, 5, 2, translation_std=0.5, generator=gen).double()  # (B, N, L) tokens
+    T_0 = T_s @ se3.random_se3(3, 5, 2, translation_std=0.0, generator=gen).double()
+    s = torch.full((3, 5), 0.2, dtype=torch.float64)  # one level per chain
+    schedule = NoiseSchedule(rotation_power=power)
+    sigma = schedule.sigmas(s)[1][..., None, None]  # (B, N, 1, 1)
+    sd = 1.0
+    c_skip, c_out = sd**2 / (sigma**2 + sd**2), sigma * sd / torch.sqrt(sigma**2 + sd**2)
+    f_r = (rotmat_to_rot6d(T_0[..., :3, :3]) - c_skip * rotmat_to_rot6d(T_s[..., :3, :3])) / c_out
+    v = denoising_vector(T_s, s, torch.zeros(3, 5, 2, 3, dtype=torch.float64), f_r, sd, power)
+    target = normalise(tangent_between(T_s, T_0), s[..., None].expand(3, 5, 2), schedule)
+    assert torch.allclose(v[..., 3:], target[..., 3:], atol=1e-6)
+    step = so3_log(T_s[..., :3, :3].transpose(-1, -2) @ T_0[..., :3, :3])
+    assert torch.allclose(v[..., 3:] * sigma, step, atol=1e-6)

@@ -135,13 +135,13 @@ def test_resume_can_move_the_end_of_the_run(runs: Runs, tmp_path: Path, monkeypa
 def test_init_starts_a_new_run_from_a_model(runs: Runs, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setattr(text_module, "_MODEL", FakeSentenceModel())
     source = load_policy(runs.whole)
-    # the source model's own sizes win; an extension (pose_fourier) may be added
-    other_policy = dataclasses.replace(TINY, width=2 * TINY.width, pose_fourier=True)
+    # the source model's own sizes win; an extension (pose_fourier) may be added, the schedule's rotation power changed
+    other_policy = dataclasses.replace(TINY, width=2 * TINY.width, pose_fourier=True, rotation_power=0.5)
     # one step at a vanishing learning rate: the weights stay the source's EMA weights
     still = dataclasses.replace(CONFIG.train, steps=1, lr=1e-12, warmup=1)
     config = RunConfig(policy=other_policy, train=still)
     run = train(runs.data, tmp_path / "tuned", config, progress=False, init=runs.whole)
-    extended = dataclasses.replace(TINY, pose_fourier=True)
+    extended = dataclasses.replace(TINY, pose_fourier=True, rotation_power=0.5)  # the schedule may change too
     raw = ComokPolicy(extended)
     load_weights(raw, run / "checkpoints" / "step_0000001" / RAW_WEIGHTS)
     weights = raw.state_dict()
@@ -197,11 +197,12 @@ def test_lr_factor_warms_up_linearly_then_follows_a_cosine() -> None:
     assert lr_factor(0, TrainConfig(steps=5, warmup=0)) == pytest.approx(1.0)  # no warm-up
 
 
-@pytest.mark.parametrize("name", ["default.json", "finetune.json", "finetune_keypoint.json"])
+@pytest.mark.parametrize("name", ["default.json", "finetune.json", "finetune_keypoint.json", "finetune_rotation.json"])
 def test_configs_in_the_repository_load(name: str) -> None:
     cfg = load_run_config(Path(__file__).parents[2] / "configs" / name)  # validates every section
     assert cfg.policy.pose_fourier == name.startswith("finetune")  # what docs/policy.md says of them
-    assert (cfg.train.affordance_weight > 1) == (name == "finetune_keypoint.json")
+    assert (cfg.train.affordance_weight > 1) == (name in ("finetune_keypoint.json", "finetune_rotation.json"))
+    assert (cfg.policy.rotation_power < 1) == (name == "finetune_rotation.json")
 
 
 def test_denoising_report_of_a_run(

@@ -43,6 +43,11 @@ class PolicyConfig:
             points' at the encoding's resolution (~1 cm wavelength at 8 bands). Its projection
             starts at zero: a model trained without it can start a run with it
             (:data:`EXTENSIONS`), computing the same function at the first step.
+        rotation_power: The rotation noise of level ``s`` is ``pi s^rotation_power``
+            (:class:`comok.policy.diffusion.NoiseSchedule`; the translation's stays ``s``). Below 1
+            the rotation is still noisy where the translation is already close: a yaw with
+            several answers (a slot and its reverse) is then decided with the pose near its place.
+            A fine-tune may change it (:data:`EXTENSIONS`); the sampler follows the model's.
     """
 
     width: int = 128
@@ -62,6 +67,7 @@ class PolicyConfig:
     text_dim: int = TEXT_DIM
     rotation_sigma_data: float = 1.0
     pose_fourier: bool = False
+    rotation_power: float = 1.0
 
     def __post_init__(self) -> None:
         positive = (
@@ -90,6 +96,8 @@ class PolicyConfig:
             raise InvalidInputError(
                 "policy.rotation_sigma_data", f"must be > 0 [rad], got {self.rotation_sigma_data!r}"
             )
+        if not (isinstance(self.rotation_power, int | float) and 0 < self.rotation_power <= 1):
+            raise InvalidInputError("policy.rotation_power", f"must be in (0, 1], got {self.rotation_power!r}")
         if not 0 < self.s_min < 1:
             raise InvalidInputError("policy.s_min", f"must be in (0, 1), got {self.s_min!r}")
 
@@ -119,6 +127,8 @@ class PolicyConfig:
         return cls(**data)
 
 
-EXTENSIONS: tuple[str, ...] = ("pose_fourier",)
-"""Options whose parameters start at zero, so that weights trained without them still load (the
-new parameters keep their zero initialisation) and compute the same function."""
+EXTENSIONS: tuple[str, ...] = ("pose_fourier", "rotation_power")
+"""What a warm start may change: options whose parameters start at zero, so that weights trained
+without them still load (the new parameters keep their zero initialisation) and compute the same
+function (``pose_fourier``), and the noise schedule's ``rotation_power``, which a fine-tune
+retrains the network for."""

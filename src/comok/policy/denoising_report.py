@@ -66,7 +66,7 @@ def denoising_errors(
         raise InvalidInputError("draws", f"must be >= 1, got {draws}")
     model = policy.model.eval()
     cfg = model.cfg
-    schedule = NoiseSchedule(s_min=cfg.s_min)
+    schedule = NoiseSchedule.for_policy(cfg)
     gen = torch.Generator().manual_seed(seed)
     L = cfg.num_pose_tokens
     total = np.zeros((len(levels), L, 6))

@@ -8,9 +8,10 @@ Every pose token (a stage's ``T_affordance`` or one frame of its ``T_action_seq`
 
 with one noise level ``s`` in (0, 1] per sample and the schedule ``sigma_t(s) = s * SIGMA_T_MAX``
 (translations in normalised scene units, so the largest level covers the whole scene) and
-``sigma_r(s) = s * SIGMA_R_MAX`` (rotation noise up to ~pi, where the noisy rotation is nearly
-uniform). The decoupling keeps rotation noise from swinging translations about the origin, which
-the SE(3) exponential would do.
+``sigma_r(s) = s^p * SIGMA_R_MAX`` (rotation noise up to ~pi, where the noisy rotation is nearly
+uniform; ``p`` = ``rotation_power``, 1 by default: with ``p < 1`` the rotation stays noisy while
+the translation is already close, see ``docs/policy.md``). The decoupling keeps rotation noise
+from swinging translations about the origin, which the SE(3) exponential would do.
 
 The network regresses the *denoising vector* in the tangent space at the noisy pose, the step
 that takes it back to the clean pose, normalised by the noise level::
@@ -42,6 +43,7 @@ import torch
 
 from comok.errors import InvalidInputError
 from comok.geometry.so3 import random_rotation, so3_exp, so3_log
+from comok.policy.config import PolicyConfig
 
 SIGMA_T_MAX = 1.0  # [normalised scene units]
 SIGMA_R_MAX = math.pi  # [rad]
@@ -57,16 +59,24 @@ class NoiseSchedule:
     s_min: float = 2e-3
     sigma_t_max: float = SIGMA_T_MAX
     sigma_r_max: float = SIGMA_R_MAX
+    rotation_power: float = 1.0  # sigma_r = s ** rotation_power * sigma_r_max
 
     def __post_init__(self) -> None:
         if not 0 < self.s_min < 1:
             raise InvalidInputError("s_min", f"must be in (0, 1), got {self.s_min}")
         if self.sigma_t_max <= 0 or self.sigma_r_max <= 0:
             raise InvalidInputError("sigma_max", "noise scales must be positive")
+        if not 0 < self.rotation_power <= 1:
+            raise InvalidInputError("rotation_power", f"must be in (0, 1], got {self.rotation_power}")
+
+    @classmethod
+    def for_policy(cls, cfg: PolicyConfig) -> NoiseSchedule:
+        """The schedule a policy network is trained and sampled with (``s_min``, ``rotation_power``)."""
+        return cls(s_min=cfg.s_min, rotation_power=cfg.rotation_power)
 
     def sigmas(self, s: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """``(sigma_t, sigma_r)`` for levels ``s`` (same shape)."""
-        return s * self.sigma_t_max, s * self.sigma_r_max
+        return s * self.sigma_t_max, s**self.rotation_power * self.sigma_r_max
 
     def sample_levels(self, shape: tuple[int, ...], generator: torch.Generator | None = None) -> torch.Tensor:
         """Training levels, log-uniform in ``[s_min, 1]`` (every scale gets equal weight)."""
@@ -163,9 +173,13 @@ def sample(
             T = T0
             break
         back = tangent_between(T0, T)  # the remaining step, seen from the clean estimate
-        fresh = eta * float(s_next)
-        keep = math.sqrt(max(float(s_next) ** 2 - fresh**2, 0.0)) / float(s)
+        # per part (translation, rotation): keep the share sigma_next / sigma of the remaining step,
+        # less what fresh noise (eta * sigma_next) replaces; both sigmas come from the schedule, so a
+        # rotation power other than 1 anneals the rotation at its own rate
+        (sig_t, sig_r), (nxt_t, nxt_r) = (schedule.sigmas(torch.tensor(float(v))) for v in (s, s_next))
+        damp = math.sqrt(max(1.0 - eta**2, 0.0))
+        keep = torch.cat((torch.full((3,), damp * float(nxt_t / sig_t)), torch.full((3,), damp * float(nxt_r / sig_r))))
         z = torch.randn(*shape, 6, generator=generator)
-        noise = torch.cat((schedule.sigma_t_max * fresh * z[..., :3], schedule.sigma_r_max * fresh * z[..., 3:]), -1)
+        noise = torch.cat((eta * float(nxt_t) * z[..., :3], eta * float(nxt_r) * z[..., 3:]), -1)
         T = apply_tangent(T0, keep * back + noise)
     return T

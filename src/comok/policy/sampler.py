@@ -70,7 +70,7 @@ def sample_candidates(
     and ranking scores ``(B, N)``."""
     cfg = cfg or SamplerConfig()
     model.eval()
-    schedule = NoiseSchedule(s_min=model.cfg.s_min)
+    schedule = NoiseSchedule.for_policy(model.cfg)
     memory = model.encode(inputs)
     B, L = memory.pose_valid.shape
     slots = memory.pose_valid.any(0).nonzero().flatten()

@@ -337,7 +337,7 @@ def train(
     loader = torch.utils.data.DataLoader(
         StepDataset(dataset), batch_sampler=sampler, num_workers=tc.workers, collate_fn=Collator(texts, cfg.policy)
     )
-    schedule = NoiseSchedule(s_min=cfg.policy.s_min)
+    schedule = NoiseSchedule.for_policy(cfg.policy)
     resolved = {**cfg.to_dict(), "data": [str(p) for p in ([data] if isinstance(data, str | os.PathLike) else data)]}
     if resume and changed:
         resolved["horizon_changed_at"] = changed
