@@ -181,7 +181,8 @@ def test_policy_config_validation() -> None:
 
 @pytest.mark.parametrize("power", [1.0, 0.5])
 def test_denoising_vector_uses_the_schedules_rotation_noise(power: float) -> None:
-    """Outputs naming the clean rotation give the schedule's normalised step back to it."""
+    """Outputs naming the clean rotation give the schedule's normalised step back to it, and the
+    network normalises with its own config's schedule."""
     from comok.geometry.so3 import rotmat_to_rot6d, so3_log
     from comok.policy.diffusion import NoiseSchedule, normalise, tangent_between
 
@@ -194,8 +195,9 @@ def test_denoising_vector_uses_the_schedules_rotation_noise(power: float) -> Non
     sd = 1.0
     c_skip, c_out = sd**2 / (sigma**2 + sd**2), sigma * sd / torch.sqrt(sigma**2 + sd**2)
     f_r = (rotmat_to_rot6d(T_0[..., :3, :3]) - c_skip * rotmat_to_rot6d(T_s[..., :3, :3])) / c_out
-    v = denoising_vector(T_s, s, torch.zeros(3, 5, 2, 3, dtype=torch.float64), f_r, sd, power)
+    v = denoising_vector(T_s, schedule.sigmas(s)[1], torch.zeros(3, 5, 2, 3, dtype=torch.float64), f_r, sd)
     target = normalise(tangent_between(T_s, T_0), s[..., None].expand(3, 5, 2), schedule)
     assert torch.allclose(v[..., 3:], target[..., 3:], atol=1e-6)
     step = so3_log(T_s[..., :3, :3].transpose(-1, -2) @ T_0[..., :3, :3])
     assert torch.allclose(v[..., 3:] * sigma, step, atol=1e-6)
+    assert ComokPolicy(replace(TINY, rotation_power=power)).schedule == schedule

@@ -36,7 +36,7 @@ from torch import nn
 
 from comok.geometry.so3 import rot6d_to_rotmat, rotmat_to_rot6d, so3_log
 from comok.policy.config import PolicyConfig
-from comok.policy.diffusion import SIGMA_R_MAX
+from comok.policy.diffusion import NoiseSchedule
 from comok.policy.layers import DecoderLayer, EncoderLayer
 from comok.policy.pointcloud import Grouping, PointTokenizer, fourier_features, make_grouping
 
@@ -124,12 +124,7 @@ def pose_features(T: torch.Tensor) -> torch.Tensor:
 
 
 def denoising_vector(
-    T: torch.Tensor,
-    s: torch.Tensor,
-    f_t: torch.Tensor,
-    f_r: torch.Tensor,
-    sigma_data: float,
-    rotation_power: float = 1.0,
+    T: torch.Tensor, sigma_r: torch.Tensor, f_t: torch.Tensor, f_r: torch.Tensor, sigma_data: float
 ) -> torch.Tensor:
     """The normalised denoising vector ``(..., 6)`` from the network's raw outputs.
 
@@ -137,14 +132,15 @@ def denoising_vector(
     translations). Rotation: a clean-rotation estimate with EDM-style preconditioning,
     ``R0_hat = GramSchmidt(c_skip rot6d(R_s) + c_out f_r)``, ``c_skip = sd^2 / (sigma^2 + sd^2)``,
     ``c_out = sigma sd / sqrt(sigma^2 + sd^2)`` (``sd`` = ``sigma_data`` [rad]), and the vector is
-    ``log(R_s^T R0_hat) / sigma_r`` (``sigma_r = pi s^rotation_power``). At small noise the network
-    thus outputs a world-frame correction of the noisy rotation, at large noise the clean rotation itself; asking it for
+    ``log(R_s^T R0_hat) / sigma_r`` (``sigma_r (B, N)``: the schedule's rotation noise of each
+    chain's level). At small noise the network thus outputs a world-frame correction of the noisy
+    rotation, at large noise the clean rotation itself; asking it for
     ``log(R_s^T R_0) / sigma_r`` directly (a product of the input rotation with the one it must
     infer) does not train: on a memorisation task the rotation loss stays near 0.8 where this
     parameterisation reaches 0.1. Zero outputs give the zero vector (``R0_hat = R_s``).
     """
     R_s = T[..., :3, :3]
-    sigma = (SIGMA_R_MAX * s**rotation_power)[..., None, None].to(T.dtype)  # (B, N, 1, 1) against (B, N, L, 6)
+    sigma = sigma_r[..., None, None].to(T.dtype)  # (B, N, 1, 1) against (B, N, L, 6)
     denom = torch.sqrt(sigma**2 + sigma_data**2)
     six = (sigma_data**2 / denom**2) * rotmat_to_rot6d(R_s) + (sigma * sigma_data / denom) * f_r
     v_r = so3_log(R_s.transpose(-1, -2) @ rot6d_to_rotmat(six)) / sigma
@@ -160,6 +156,7 @@ class ComokPolicy(nn.Module):
     def __init__(self, cfg: PolicyConfig) -> None:
         super().__init__()
         self.cfg = cfg
+        self.schedule = NoiseSchedule.for_policy(cfg)  # its rotation noise normalises the output
         W = cfg.width
         self.tokenizer = PointTokenizer(cfg)
         self.text_proj = nn.Linear(cfg.text_dim, W)
@@ -255,4 +252,5 @@ class ComokPolicy(nn.Module):
         for layer, kv in zip(self.decoder, memory.kv, strict=True):
             h = layer(h, self_allowed, kv, cross)
         raw = self.out(self.out_norm(h))
-        return denoising_vector(T, s, raw[..., :3], raw[..., 3:], self.cfg.rotation_sigma_data, self.cfg.rotation_power)
+        sigma_r = self.schedule.sigmas(s)[1]
+        return denoising_vector(T, sigma_r, raw[..., :3], raw[..., 3:], self.cfg.rotation_sigma_data)
