@@ -30,7 +30,7 @@ import numpy as np
 import torch
 from numpy.typing import NDArray
 
-from comok.data.loader import ComokDataset, LoaderConfig, collate
+from comok.data.loader import ComokDataset, collate
 from comok.errors import InvalidInputError
 from comok.fileio import atomic_write_bytes, atomic_write_text
 from comok.policy.checkpoint import LoadedPolicy
@@ -94,7 +94,9 @@ def denoising_errors(
 def task_report(
     policy: LoadedPolicy, dataset: ComokDataset, task: str, scenes: int, levels: Sequence[float], draws: int, seed: int
 ) -> dict[str, Any]:
-    indices = [i for i in range(len(dataset)) if dataset.meta(i)["task"] == task][:scenes]
+    from comok.policy.evaluate import task_indices
+
+    indices = task_indices(dataset, task, scenes)
     errors, real = denoising_errors(policy, dataset, indices, levels, draws, seed)
     names = slot_names(policy.model.cfg.s_max, policy.model.cfg.k_max)
     slots = [int(i) for i in np.flatnonzero(real)]
@@ -173,16 +175,13 @@ def evaluate_denoising(
     seed: int = 0,
 ) -> dict[str, Any]:
     """The report of the module docstring for ``split`` samples of ``data``, written into ``out``."""
-    from comok.policy.evaluate import git_commit
+    from comok.policy.evaluate import eval_dataset, git_commit
 
     if not levels or any(not 0 < lv <= 1 for lv in levels):
         raise InvalidInputError("levels", f"must be in (0, 1], got {list(levels)}")
     if scenes < 1:
         raise InvalidInputError("scenes", f"must be >= 1, got {scenes}")
-    dataset = ComokDataset(data, LoaderConfig(splits=(split,), augment=None, s_max=policy.model.cfg.s_max))
-    if len(dataset) == 0:
-        raise InvalidInputError(str(data), f"no {split} samples with labels", "generate them with `comok generate`")
-    present = sorted({dataset.meta(i)["task"] for i in range(len(dataset))})
+    dataset, present = eval_dataset(policy, data, split)
     missing = sorted(set(tasks or ()) - set(present))
     if missing:
         raise InvalidInputError("tasks", f"{missing} have no {split} samples in {data}", f"tasks present: {present}")

@@ -143,6 +143,22 @@ def execute(record: SampleRecord, chain: ActionChain) -> bool:
     return bool(run_expert(scene, chain))
 
 
+def eval_dataset(
+    policy: LoadedPolicy, data: str | Path | Sequence[str | Path], split: str
+) -> tuple[ComokDataset, list[str]]:
+    """The unaugmented ``split`` samples of ``data`` in the policy's stage layout, and the tasks
+    among them (sorted); an error naming the fix when there are none."""
+    dataset = ComokDataset(data, LoaderConfig(splits=(split,), augment=None, s_max=policy.model.cfg.s_max))
+    if len(dataset) == 0:
+        raise InvalidInputError(str(data), f"no {split} samples with labels", "generate them with `comok generate`")
+    return dataset, sorted({dataset.meta(i)["task"] for i in range(len(dataset))})
+
+
+def task_indices(dataset: ComokDataset, task: str, scenes: int) -> list[int]:
+    """The first ``scenes`` sample indices of ``task``."""
+    return [i for i in range(len(dataset)) if dataset.meta(i)["task"] == task][:scenes]
+
+
 def evaluate_actions(
     policy: LoadedPolicy,
     data: str | Path | Sequence[str | Path],
@@ -154,16 +170,13 @@ def evaluate_actions(
 ) -> dict[str, Any]:
     """Evaluate ``policy`` on ``split`` samples of ``data``; writes the report into ``out``."""
     cfg = cfg or EvalConfig()
-    dataset = ComokDataset(data, LoaderConfig(splits=(split,), augment=None, s_max=policy.model.cfg.s_max))
-    if len(dataset) == 0:
-        raise InvalidInputError(str(data), f"no {split} samples with labels", "generate them with `comok generate`")
-    present = sorted({dataset.meta(i)["task"] for i in range(len(dataset))})
+    dataset, present = eval_dataset(policy, data, split)
     wanted = [t for t in (tasks or present) if t in present]
     sampler = SamplerConfig(num_candidates=cfg.candidates, steps=cfg.steps, eta=cfg.eta)
     results: dict[str, Any] = {}
     plots: dict[str, Any] = {}
     for task in wanted:
-        indices = [i for i in range(len(dataset)) if dataset.meta(i)["task"] == task][: cfg.scenes]
+        indices = task_indices(dataset, task, cfg.scenes)
         results[task] = evaluate_task(policy, dataset, task, indices, cfg, sampler, progress, plots)
     report = {
         "checkpoint": str(policy.path),
