@@ -201,3 +201,204 @@ def test_denoising_vector_uses_the_schedules_rotation_noise(power: float) -> Non
     step = so3_log(T_s[..., :3, :3].transpose(-1, -2) @ T_0[..., :3, :3])
     assert torch.allclose(v[..., 3:] * sigma, step, atol=1e-6)
     assert ComokPolicy(replace(TINY, rotation_power=power)).schedule == schedule
+
+
+def randomise_relative(m: ComokPolicy, seed: int = 3) -> None:
+    """Give the (zero-started) relative-attention projections random weights."""
+    gen = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        for name, p in m.named_parameters():
+            if ".rel_" in name or name.startswith("out_body."):
+                p.copy_(0.2 * torch.randn(p.shape, generator=gen))
+
+
+def test_relative_attention_matches_per_pair_keys_and_values() -> None:
+    """The factored form equals attention with an explicit key ``k + W_k rel`` and value
+    ``v + W_v rel`` for every (query, key) pair; masked keys get no weight."""
+    from comok.policy.layers import Attention
+
+    torch.manual_seed(0)
+    W, h, F, Lq, Lk = 16, 2, 6, 5, 7
+    attn = Attention(W, h, relative_dim=F).double()
+    with torch.no_grad():
+        attn.rel_k.weight.normal_()  # type: ignore[union-attr]
+        attn.rel_v.weight.normal_()  # type: ignore[union-attr]
+    x, mem = torch.randn(2, Lq, W, dtype=torch.float64), torch.randn(2, Lk, W, dtype=torch.float64)
+    rel = torch.randn(2, Lq, Lk, F, dtype=torch.float64)
+    allowed = torch.ones(2, 1, Lk, dtype=torch.bool)
+    allowed[:, :, -2:] = False
+    got = attn(x, mem, allowed, rel=rel)
+    d = W // h
+    q = attn.q(x).view(2, Lq, h, d)
+    k, v = attn.kv(mem).chunk(2, dim=-1)
+    k_pair = (k[:, None] + attn.rel_k(rel)).view(2, Lq, Lk, h, d)  # type: ignore[misc]
+    v_pair = (v[:, None] + attn.rel_v(rel)).view(2, Lq, Lk, h, d)  # type: ignore[misc]
+    logits = torch.einsum("bqhd,bqkhd->bhqk", q, k_pair) / d**0.5
+    weights = torch.softmax(logits.masked_fill(~allowed[:, None], float("-inf")), dim=-1)
+    expected = attn.out(torch.einsum("bhqk,bqkhd->bqhd", weights, v_pair).reshape(2, Lq, W))
+    assert torch.allclose(got, expected, atol=1e-10)
+    # changing a masked key's pair features changes nothing
+    rel2 = rel.clone()
+    rel2[:, :, -2:] = 100.0
+    assert torch.allclose(attn(x, mem, allowed, rel=rel2), got, atol=1e-10)
+
+
+def test_relative_attention_starts_as_the_model_without_it(reference: Reference) -> None:
+    from comok.policy.trainer import load_extended
+
+    m, x, T, s, v = reference
+    rel = ComokPolicy(replace(TINY, relative_attention=True)).eval()
+    load_extended(rel, m)
+    assert torch.allclose(run(rel, x, T, s), v, atol=1e-5)
+    randomise_relative(rel)
+    assert not torch.allclose(run(rel, x, T, s), v, atol=1e-4)  # and once trained it does change
+
+
+def test_relative_features_see_points_from_the_pose() -> None:
+    """A rigid motion of the pose and the point centres together leaves the features unchanged;
+    turning the pose alone changes them."""
+    torch.manual_seed(0)
+    m = ComokPolicy(replace(TINY, relative_attention=True)).eval()
+    from comok.policy.model import SceneMemory
+
+    gen = torch.Generator().manual_seed(6)
+    f64 = torch.float64  # the top band's wavelength is 1/128 of a unit
+    T = se3.random_se3(B, N, L, translation_std=0.5, generator=gen, dtype=f64)
+    centres = 0.3 * torch.randn(B, 10, 3, generator=gen, dtype=f64)
+    A = torch.randn(B, 10, 3, 3, generator=gen, dtype=f64)
+    shapes = A @ A.transpose(-1, -2)
+    tokens = torch.zeros(B, 13, TINY.width)  # 10 point tokens, 3 text tokens
+    allowed = torch.ones(B, 1, 13, dtype=torch.bool)
+    memory = SceneMemory(tokens, [], allowed, tokens[:, :L], tokens[:, :L, 0] > 0, centres, shapes)
+    f = m.relative_features(memory, T)
+    assert f.shape == (B, N * L, 13, 6 * TINY.fourier_bands + 6)
+    assert bool((f[:, :, 10:] == 0).all())  # the text tokens have no place
+    G = se3.random_se3(translation_std=0.4, generator=gen, dtype=f64)
+    R_G = G[:3, :3]
+    moved = replace(memory, point_centres=centres @ R_G.T + G[:3, 3], point_shapes=R_G @ shapes @ R_G.T)
+    assert torch.allclose(m.relative_features(moved, G @ T), f, atol=1e-9)
+    turned = T.clone()
+    turned[..., :3, :3] = T[..., :3, :3] @ se3.random_se3(translation_std=0.0, generator=gen, dtype=f64)[:3, :3]
+    assert not torch.allclose(m.relative_features(memory, turned), f, atol=1e-2)
+    # the shape entries: a patch elongated along the world x reads as elongated along the pose's
+    # own axis that points along the world x
+    line = torch.zeros(1, 1, 3, 3, dtype=f64)
+    line[..., 0, 0] = 1.0
+    yaw = torch.eye(4, dtype=f64)
+    yaw[:2, :2] = torch.tensor([[0.0, -1.0], [1.0, 0.0]], dtype=f64)  # pose x = world y, pose y = world -x
+    tok = tokens[:1, :1]
+    one = SceneMemory(tok, [], allowed[:1, :, :1], tok, tok[..., 0] > 0, centres[:1, :1], line)
+    entries = m.relative_features(one, yaw.expand(1, 1, 1, 4, 4))[0, 0, 0, -6:]
+    from comok.policy.model import SHAPE_GAIN
+
+    pose_frame = torch.tensor([0.0, 1.0, 0.0, 0.0, 0.0, 0.0], dtype=f64)  # (xx, yy, zz, xy, xz, yz)
+    expected = SHAPE_GAIN * (pose_frame - torch.tensor([1, 1, 1, 0, 0, 0]) / 3)
+    assert torch.allclose(entries, expected)
+
+
+def test_group_shapes_are_trace_normalised_covariances() -> None:
+    from comok.policy.model import group_shapes
+    from comok.policy.pointcloud import Grouping
+
+    gen = torch.Generator().manual_seed(8)
+    stretch = torch.tensor([3.0, 1.0, 0.1], dtype=torch.float64)
+    points = torch.randn(1, 20, 3, generator=gen, dtype=torch.float64) * stretch
+    nb = torch.arange(20).view(1, 2, 10)
+    mask = torch.ones(1, 2, 10, dtype=torch.bool)
+    mask[0, 1, 1:] = False  # the second group has one point only
+    g = Grouping(centre=nb[..., 0], neighbours=nb, neighbour_mask=mask, token_mask=torch.ones(1, 2, dtype=torch.bool))
+    C = group_shapes(points, g)
+    expected = torch.cov(points[0, :10].T)
+    assert torch.allclose(C[0, 0], expected / expected.trace())
+    assert torch.allclose(C[0, 1], torch.eye(3, dtype=torch.float64) / 3)
+
+
+def test_relative_attention_keeps_padding_invisible(reference: Reference) -> None:
+    _, x, T, s, _ = reference
+    m = model(replace(TINY, relative_attention=True))
+    randomise_relative(m)
+    v = run(m, x, T, s)
+    T2 = T.clone()
+    T2[:, :, list(PADDED_SLOTS)] = se3.random_se3(B, N, len(PADDED_SLOTS), translation_std=3.0)
+    real = list(REAL_SLOTS)
+    assert torch.allclose(run(m, x, T2, s)[:, :, real], v[:, :, real], atol=1e-6)
+    points = x.points.clone()
+    points[~x.point_mask] = 5.0 * torch.randn(int((~x.point_mask).sum()), 3)
+    assert torch.allclose(run(m, replace(x, points=points), T, s), v, atol=1e-6)
+
+
+def test_denoising_vector_body_term_acts_in_the_pose_frame() -> None:
+    """With only the pose-frame outputs, the translation step is ``R_s u`` and the rotation step
+    ``c_out w`` about the pose's own axes."""
+    gen = torch.Generator().manual_seed(9)
+    T_s = se3.random_se3(2, 3, 4, translation_std=0.5, generator=gen, dtype=torch.float64)
+    sigma_r = torch.full((2, 3), 0.4, dtype=torch.float64)
+    body = 0.5 * torch.randn(2, 3, 4, 6, generator=gen, dtype=torch.float64)
+    zeros = torch.zeros(2, 3, 4, 3, dtype=torch.float64)
+    v = denoising_vector(T_s, sigma_r, zeros, torch.zeros(2, 3, 4, 6, dtype=torch.float64), 1.0, body)
+    # f_r = 0 leaves the world-frame estimate at R_s (c_skip only rescales its columns)
+    c_out = 0.4 / (0.4**2 + 1.0) ** 0.5
+    assert torch.allclose(v[..., :3], (T_s[..., :3, :3] @ body[..., :3, None])[..., 0], atol=1e-10)
+    assert torch.allclose(v[..., 3:] * 0.4, c_out * body[..., 3:], atol=1e-10)
+
+
+def test_region_shape_starts_as_the_model_without_it_and_reads_the_region(reference: Reference) -> None:
+    from comok.policy.trainer import load_extended
+
+    m, x, T, s, v = reference
+    shaped = ComokPolicy(replace(TINY, region_shape=True)).eval()
+    load_extended(shaped, m)
+    assert torch.allclose(run(shaped, x, T, s), v, atol=1e-5)
+    with torch.no_grad():
+        assert shaped.region_in is not None
+        shaped.region_in.weight.normal_(generator=torch.Generator().manual_seed(2))
+    v2 = run(shaped, x, T, s)
+    assert not torch.allclose(v2, v, atol=1e-4)
+    # padding stays invisible: padded slots and masked points
+    T2 = T.clone()
+    T2[:, :, list(PADDED_SLOTS)] = se3.random_se3(B, N, len(PADDED_SLOTS), translation_std=3.0)
+    real = list(REAL_SLOTS)
+    assert torch.allclose(run(shaped, x, T2, s)[:, :, real], v2[:, :, real], atol=1e-6)
+    points = x.points.clone()
+    points[~x.point_mask] = 5.0 * torch.randn(int((~x.point_mask).sum()), 3)
+    assert torch.allclose(run(shaped, replace(x, points=points), T, s), v2, atol=1e-6)
+
+
+def test_region_features_turn_with_the_pose_and_not_with_the_scene() -> None:
+    """Turning scene and poses together about the vertical leaves each pose's view of its
+    regions' shapes unchanged; turning the poses alone does not."""
+    from comok.policy.model import SceneMemory
+
+    m = ComokPolicy(replace(TINY, region_shape=True)).eval()
+    f64 = torch.float64
+    gen = torch.Generator().manual_seed(10)
+    A = torch.randn(B, L, 2, 3, 3, generator=gen, dtype=f64)
+    shapes = A @ A.transpose(-1, -2)
+    shapes = shapes / shapes.diagonal(dim1=-2, dim2=-1).sum(-1)[..., None, None]
+    T = se3.random_se3(B, N, L, translation_std=0.5, generator=gen, dtype=f64)
+    tok = torch.zeros(B, 1, TINY.width)
+    memory = SceneMemory(tok, [], tok[..., 0] > 0, tok, tok[..., 0] > 0, slot_regions=shapes)
+    f = m.region_features(memory, T)
+    assert f.shape == (B, N, L, 12)
+    G = se3.random_se3(translation_std=0.3, generator=gen, dtype=f64)
+    turned = replace(memory, slot_regions=G[:3, :3] @ shapes @ G[:3, :3].T)
+    assert torch.allclose(m.region_features(turned, G @ T), f, atol=1e-9)
+    assert not torch.allclose(m.region_features(turned, T), f, atol=1e-3)
+
+
+def test_region_shapes_average_each_regions_tokens() -> None:
+    from comok.policy.model import region_shapes
+
+    cfg = TINY
+    T = cfg.groups_all + cfg.num_regions * cfg.groups_per_region
+    gen = torch.Generator().manual_seed(11)
+    shapes = torch.rand(1, T, 3, 3, generator=gen)
+    mask = torch.ones(1, T, dtype=torch.bool)
+    g = cfg.groups_per_region
+    mask[0, cfg.groups_all + g : cfg.groups_all + 2 * g] = False  # region 1 (stage 0's o_env) is empty
+    mask[0, cfg.groups_all] = False  # region 0 lost one token
+    out = region_shapes(cfg, shapes, mask)
+    assert out.shape == (1, cfg.s_max, 2, 3, 3)
+    assert torch.allclose(out[0, 0, 0], shapes[0, cfg.groups_all + 1 : cfg.groups_all + g].mean(0))
+    assert torch.allclose(out[0, 0, 1], torch.eye(3) / 3)
+    assert torch.allclose(out[0, 1, 0], shapes[0, cfg.groups_all + 2 * g : cfg.groups_all + 3 * g].mean(0))

@@ -135,13 +135,15 @@ def test_resume_can_move_the_end_of_the_run(runs: Runs, tmp_path: Path, monkeypa
 def test_init_starts_a_new_run_from_a_model(runs: Runs, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setattr(text_module, "_MODEL", FakeSentenceModel())
     source = load_policy(runs.whole)
-    # the source model's own sizes win; an extension (pose_fourier) may be added, the schedule's rotation power changed
-    other_policy = dataclasses.replace(TINY, width=2 * TINY.width, pose_fourier=True, rotation_power=0.5)
+    # the source model's own sizes win; extensions (pose_fourier, relative_attention, region_shape) may be added,
+    # the schedule's rotation power changed
+    on = {"pose_fourier": True, "relative_attention": True, "region_shape": True, "rotation_power": 0.5}
+    other_policy = dataclasses.replace(TINY, width=2 * TINY.width, **on)
     # one step at a vanishing learning rate: the weights stay the source's EMA weights
     still = dataclasses.replace(CONFIG.train, steps=1, lr=1e-12, warmup=1)
     config = RunConfig(policy=other_policy, train=still)
     run = train(runs.data, tmp_path / "tuned", config, progress=False, init=runs.whole)
-    extended = dataclasses.replace(TINY, pose_fourier=True, rotation_power=0.5)  # the schedule may change too
+    extended = dataclasses.replace(TINY, **on)  # the schedule may change too
     raw = ComokPolicy(extended)
     load_weights(raw, run / "checkpoints" / "step_0000001" / RAW_WEIGHTS)
     weights = raw.state_dict()
@@ -149,7 +151,9 @@ def test_init_starts_a_new_run_from_a_model(runs: Runs, tmp_path: Path, monkeypa
         assert torch.allclose(a, weights[name], atol=1e-9), name
     # the added projection starts (and, at this learning rate, stays) at zero: the same function
     extra = {n: t for n, t in weights.items() if n not in source.model.state_dict()}
-    assert set(extra) == {"pose_position.weight", "pose_position.bias"}
+    relative = {f"decoder.{i}.cross_attn.rel_{kv}.weight" for i in range(TINY.decoder_layers) for kv in "kv"}
+    heads = {f"{name}.{p}" for name in ("pose_position", "out_body", "region_in") for p in ("weight", "bias")}
+    assert set(extra) == heads | relative
     assert all(float(t.abs().max()) < 1e-9 for t in extra.values())
     saved = json.loads((run / "config.json").read_text())
     assert saved["init_from"] == str(source.path) and saved["init_step"] == 4
@@ -197,12 +201,18 @@ def test_lr_factor_warms_up_linearly_then_follows_a_cosine() -> None:
     assert lr_factor(0, TrainConfig(steps=5, warmup=0)) == pytest.approx(1.0)  # no warm-up
 
 
-@pytest.mark.parametrize("name", ["default.json", "finetune.json", "finetune_keypoint.json", "finetune_rotation.json"])
+CONFIGS = sorted(p.name for p in (Path(__file__).parents[2] / "configs").glob("*.json"))
+
+
+@pytest.mark.parametrize("name", CONFIGS)
 def test_configs_in_the_repository_load(name: str) -> None:
     cfg = load_run_config(Path(__file__).parents[2] / "configs" / name)  # validates every section
-    assert cfg.policy.pose_fourier == name.startswith("finetune")  # what docs/policy.md says of them
-    assert (cfg.train.affordance_weight > 1) == (name in ("finetune_keypoint.json", "finetune_rotation.json"))
-    assert (cfg.policy.rotation_power < 1) == (name == "finetune_rotation.json")
+    # what docs/policy.md says of them
+    assert cfg.policy.pose_fourier == name.startswith("finetune")
+    later = ("finetune_keypoint.json", "finetune_rotation.json", "finetune_relative.json")
+    assert (cfg.train.affordance_weight > 1) == (name in later)
+    assert {"finetune_rotation.json": 0.5, "finetune_relative.json": 0.25}.get(name, 1.0) == cfg.policy.rotation_power
+    assert cfg.policy.relative_attention == (name == "finetune_relative.json")
 
 
 def test_denoising_report_of_a_run(
@@ -218,7 +228,7 @@ def test_denoising_report_of_a_run(
     # a network that outputs the zero vector scores 1 per component at small levels: the target is the noise
     monkeypatch.setattr(policy.model, "denoise", lambda memory, T, s: torch.zeros(*T.shape[:3], 6))
     errors, real = denoising_errors(policy, dataset, list(range(8)), levels=(0.01,), draws=64, seed=3)
-    assert errors.shape == (1, TINY.num_pose_tokens, 6)
+    assert errors.shape == (1, TINY.num_pose_tokens, 7)  # the six components, then t_blind
     assert real.tolist() == [False, True, True, False, True, True, True, True, False, False, False, False]
     assert bool((abs(errors[0, real] - 1.0) < 0.25).all()), errors[0, real]
     assert bool(np.isnan(errors[0, ~real]).all())

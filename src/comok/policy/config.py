@@ -48,6 +48,20 @@ class PolicyConfig:
             the rotation is still noisy where the translation is already close: a yaw with
             several answers (a slot and its reverse) is then decided with the pose near its place.
             A fine-tune may change it (:data:`EXTENSIONS`); the sampler follows the model's.
+        relative_attention: The decoder's cross-attention also sees where each point token lies
+            *in the pose's own frame* (the Fourier encoding of ``R^T (c - t)``), in its logits and
+            in what it reads out. A pose can then ask "is the slot floor straight ahead of me, or
+            a jaw?", which an axis of symmetry needs (a slot reads the same from both ends, so the
+            average position of its points says nothing of its direction). Its projections start
+            at zero: a warm start may switch it on (:data:`EXTENSIONS`), computing the same
+            function at the first step.
+        region_shape: Each pose token also gets the shape of its stage's two regions
+            (o_manipulated, o_env) seen from its own frame: ``R^T C R`` of the region's mean
+            group covariance ``C`` (:func:`comok.policy.model.group_shapes`). The mean is a
+            region's second moment: it names a clamp's slot axis (a linear read-out gives it to
+            4 - 5 deg on held-out clamps) where the point positions cannot, and in the pose's
+            frame it says directly how far the pose is turned from it. Zero start, like
+            ``pose_fourier`` (:data:`EXTENSIONS`).
     """
 
     width: int = 128
@@ -68,6 +82,8 @@ class PolicyConfig:
     rotation_sigma_data: float = 1.0
     pose_fourier: bool = False
     rotation_power: float = 1.0
+    relative_attention: bool = False
+    region_shape: bool = False
 
     def __post_init__(self) -> None:
         positive = (
@@ -127,8 +143,8 @@ class PolicyConfig:
         return cls(**data)
 
 
-EXTENSIONS: tuple[str, ...] = ("pose_fourier", "rotation_power")
+EXTENSIONS: tuple[str, ...] = ("pose_fourier", "rotation_power", "relative_attention", "region_shape")
 """What a warm start may change: options whose parameters start at zero, so that weights trained
 without them still load (the new parameters keep their zero initialisation) and compute the same
-function (``pose_fourier``), and the noise schedule's ``rotation_power``, which a fine-tune
-retrains the network for."""
+function (``pose_fourier``, ``relative_attention``, ``region_shape``), and the noise schedule's
+``rotation_power``, which a fine-tune retrains the network for."""

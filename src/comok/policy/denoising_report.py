@@ -15,6 +15,13 @@ keep one rotation): their independent noises half cancel. Two modes of the clean
 direction and its reverse) do not raise the error at small levels, where the noisy pose is near
 one of them.
 
+``t_blind`` asks where a pose's *place* comes from: the mean squared error of the translation
+components when every noisy pose keeps its noisy position but gets a uniformly random rotation.
+Near ``t_x .. t_z`` the network finds the place from the scene; far above them it reads it off
+the pose's own rotation (a cable's insert frame at the slot end its yaw points away from), which
+the sampler cannot use: its rotations at those levels are still random, so such a network puts
+its candidates on a ring around the goal, at the angle of their random yaw.
+
 Writes ``denoising.md`` (one table per task), ``denoising.json`` (every figure) and
 ``denoising.png`` (the tables as heat maps).
 """
@@ -33,13 +40,14 @@ from numpy.typing import NDArray
 from comok.data.loader import ComokDataset, collate
 from comok.errors import InvalidInputError
 from comok.fileio import atomic_write_bytes, atomic_write_text
+from comok.geometry.so3 import random_rotation
 from comok.policy.checkpoint import LoadedPolicy
 from comok.policy.diffusion import NoiseSchedule, add_noise
 from comok.policy.model import pose_valid
 from comok.policy.objective import inputs_from_batch, target_poses
 
 LEVELS = (0.01, 0.03, 0.1, 0.3)
-COMPONENTS = ("t_x", "t_y", "t_z", "r_x", "r_y", "r_z")
+COMPONENTS = ("t_x", "t_y", "t_z", "r_x", "r_y", "r_z", "t_blind")
 BATCH = 8  # scenes per network call
 
 
@@ -57,9 +65,10 @@ def denoising_errors(
     draws: int = 8,
     seed: int = 0,
 ) -> tuple[NDArray[np.float64], NDArray[np.bool_]]:
-    """Mean squared error ``(len(levels), L, 6)`` of the denoising vector over the scenes
-    ``indices`` and ``draws`` noise draws each, and the slots real in any of them ``(L,)``.
-    Slots real in only some scenes are averaged over those."""
+    """Mean squared error ``(len(levels), L, 7)`` of the denoising vector over the scenes
+    ``indices`` and ``draws`` noise draws each (:data:`COMPONENTS`: the six components, then
+    ``t_blind``), and the slots real in any of them ``(L,)``. Slots real in only some scenes are
+    averaged over those."""
     if not indices:
         raise InvalidInputError("indices", "no scenes to evaluate", "pass at least one sample index")
     if draws < 1:
@@ -68,8 +77,9 @@ def denoising_errors(
     cfg = model.cfg
     schedule = NoiseSchedule.for_policy(cfg)
     gen = torch.Generator().manual_seed(seed)
+    gen_blind = torch.Generator().manual_seed(seed + 1)  # its own stream: the other figures keep their draws
     L = cfg.num_pose_tokens
-    total = np.zeros((len(levels), L, 6))
+    total = np.zeros((len(levels), L, len(COMPONENTS)))
     count = np.zeros(L)
     for start in range(0, len(indices), BATCH):
         batch = collate([dataset[i] for i in indices[start : start + BATCH]])
@@ -84,6 +94,10 @@ def denoising_errors(
                 T0[:, None].expand(B, draws, L, 4, 4), s[..., None].expand(B, draws, L), schedule, gen
             )
             err = ((model.denoise(memory, T_s, s) - target) ** 2).mean(1).numpy()  # (B, L, 6)
+            blind = T_s.clone()
+            blind[..., :3, :3] = random_rotation(B, draws, L, generator=gen_blind)
+            err_blind = ((model.denoise(memory, blind, s)[..., :3] - target[..., :3]) ** 2).mean((1, -1)).numpy()
+            err = np.concatenate((err, err_blind[..., None]), axis=-1)
             total[a] += (err * valid[..., None]).sum(0)
         count += valid.sum(0)
     real = count > 0
@@ -121,7 +135,8 @@ def markdown(report: dict[str, Any]) -> str:
         "",
         "Mean squared error of the normalised denoising vector: 1 = nothing learnt (the target is the",
         "noise), 0 = exact; 0.5 = two slots sharing a clean value averaged without reading the scene.",
-        "Translations in the world frame, rotations about the noisy pose's own axes.",
+        "Translations in the world frame, rotations about the noisy pose's own axes; t_blind: the",
+        "translation error with the noisy rotations replaced by random ones (see `docs/policy.md`).",
     ]
     for task, entry in report["tasks"].items():
         lines += ["", f"## {task} ({entry['scenes']} scenes)", "", "| slot | level | " + " | ".join(COMPONENTS) + " |"]

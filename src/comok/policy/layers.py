@@ -3,20 +3,36 @@
 
 from __future__ import annotations
 
+import math
+
 import torch
 from torch import nn
 from torch.nn import functional
 
 
 class Attention(nn.Module):
-    """Multi-head attention; ``allowed`` ``(B, 1 or Lq, Lk)`` bool, True where a query may look."""
+    """Multi-head attention; ``allowed`` ``(B, 1 or Lq, Lk)`` bool, True where a query may look.
 
-    def __init__(self, width: int, heads: int) -> None:
+    With ``relative_dim`` each (query, key) pair may also carry features ``rel (B, Lq, Lk, F)``
+    (where the key lies seen from the query): they add ``W_k rel`` to that pair's key and
+    ``W_v rel`` to its value. Both projections start at zero, so the layer first computes plain
+    attention. Per head this costs ``q W_k`` once per query (``F`` wide) and one ``Lq x Lk x F``
+    contraction each for the logits and the read-out; no ``Lq x Lk x width`` tensor is formed.
+    """
+
+    def __init__(self, width: int, heads: int, relative_dim: int = 0) -> None:
         super().__init__()
         self.heads = heads
         self.q = nn.Linear(width, width)
         self.kv = nn.Linear(width, 2 * width)
         self.out = nn.Linear(width, width)
+        self.rel_k: nn.Linear | None = None
+        self.rel_v: nn.Linear | None = None
+        if relative_dim:
+            self.rel_k = nn.Linear(relative_dim, width, bias=False)
+            self.rel_v = nn.Linear(relative_dim, width, bias=False)
+            nn.init.zeros_(self.rel_k.weight)
+            nn.init.zeros_(self.rel_v.weight)
 
     def keys_values(self, memory: torch.Tensor) -> torch.Tensor:
         """``(2, B, heads, Lk, W / heads)``: the projected memory (reusable across queries)."""
@@ -25,16 +41,32 @@ class Attention(nn.Module):
         return kv.view(B, Lk, 2, self.heads, W // self.heads).permute(2, 0, 3, 1, 4).contiguous()
 
     def forward(
-        self, x: torch.Tensor, memory: torch.Tensor | None, allowed: torch.Tensor, kv: torch.Tensor | None = None
+        self,
+        x: torch.Tensor,
+        memory: torch.Tensor | None,
+        allowed: torch.Tensor,
+        kv: torch.Tensor | None = None,
+        rel: torch.Tensor | None = None,
     ) -> torch.Tensor:
-        """``x (B, Lq, W)`` attends to ``memory (B, Lk, W)`` (or its precomputed ``kv``)."""
+        """``x (B, Lq, W)`` attends to ``memory (B, Lk, W)`` (or its precomputed ``kv``); ``rel``
+        ``(B, Lq, Lk, F)`` the pair features of a layer built with ``relative_dim = F``."""
         B, Lq, W = x.shape
         h = self.heads
         q = self.q(x).view(B, Lq, h, W // h).transpose(1, 2)
         if kv is None:
             assert memory is not None
             kv = self.keys_values(memory)
-        y = functional.scaled_dot_product_attention(q, kv[0], kv[1], attn_mask=allowed[:, None])
+        if rel is None or self.rel_k is None or self.rel_v is None:
+            y = functional.scaled_dot_product_attention(q, kv[0], kv[1], attn_mask=allowed[:, None])
+        else:
+            d = W // h
+            F = rel.shape[-1]
+            # q . (k + W_k rel) = q . k + (W_k^T q) . rel, per head
+            q_rel = torch.einsum("bhqd,hdf->bhqf", q, self.rel_k.weight.view(h, d, F))
+            logits = (q @ kv[0].transpose(-1, -2) + torch.einsum("bhqf,bqkf->bhqk", q_rel, rel)) / math.sqrt(d)
+            weights = torch.softmax(logits.masked_fill(~allowed[:, None], -math.inf), dim=-1)
+            read = torch.einsum("bhqk,bqkf->bhqf", weights, rel)  # the weighted pair features
+            y = weights @ kv[1] + torch.einsum("bhqf,hdf->bhqd", read, self.rel_v.weight.view(h, d, F))
         out: torch.Tensor = self.out(y.transpose(1, 2).reshape(B, Lq, W))
         return out
 
@@ -64,23 +96,28 @@ class DecoderLayer(nn.Module):
     (pre-norm, residual). The ``N`` chains of a scene share one cross-attention call, their tokens
     flattened into one query sequence, so the scene's keys and values are projected once."""
 
-    def __init__(self, width: int, heads: int, ratio: int) -> None:
+    def __init__(self, width: int, heads: int, ratio: int, relative_dim: int = 0) -> None:
         super().__init__()
         self.norm1, self.norm2, self.norm3 = nn.LayerNorm(width), nn.LayerNorm(width), nn.LayerNorm(width)
         self.self_attn = Attention(width, heads)
-        self.cross_attn = Attention(width, heads)
+        self.cross_attn = Attention(width, heads, relative_dim)
         self.mlp = mlp(width, ratio)
 
     def forward(
-        self, x: torch.Tensor, self_allowed: torch.Tensor, kv: torch.Tensor, cross_allowed: torch.Tensor
+        self,
+        x: torch.Tensor,
+        self_allowed: torch.Tensor,
+        kv: torch.Tensor,
+        cross_allowed: torch.Tensor,
+        rel: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """``x (B, N, L, W)``; ``self_allowed (B, 1, L)``; ``kv`` from :meth:`keys_values` of the
-        scene tokens; ``cross_allowed (B, 1 or N * L, T)``."""
+        scene tokens; ``cross_allowed (B, 1 or N * L, T)``; ``rel (B, N * L, T, F)`` or None."""
         B, N, L, W = x.shape
         y = self.norm1(x).flatten(0, 1)
         allowed = self_allowed[:, None].expand(B, N, 1, L).flatten(0, 1)
         x = x + self.self_attn(y, y, allowed).view(B, N, L, W)
-        x = x + self.cross_attn(self.norm2(x).view(B, N * L, W), None, cross_allowed, kv).view(B, N, L, W)
+        x = x + self.cross_attn(self.norm2(x).view(B, N * L, W), None, cross_allowed, kv, rel).view(B, N, L, W)
         out: torch.Tensor = x + self.mlp(self.norm3(x))
         return out
 

@@ -34,7 +34,7 @@ from dataclasses import dataclass, fields, replace
 import torch
 from torch import nn
 
-from comok.geometry.so3 import rot6d_to_rotmat, rotmat_to_rot6d, so3_log
+from comok.geometry.so3 import rot6d_to_rotmat, rotmat_to_rot6d, so3_exp, so3_log
 from comok.policy.config import PolicyConfig
 from comok.policy.diffusion import NoiseSchedule
 from comok.policy.layers import DecoderLayer, EncoderLayer
@@ -95,6 +95,9 @@ class SceneMemory:
     cross_allowed: torch.Tensor  # (B, 1, T) bool, or (B, L, T) with stage attention masks
     pose_context: torch.Tensor  # (B, L, W)
     pose_valid: torch.Tensor  # (B, L) bool
+    point_centres: torch.Tensor | None = None  # (B, Tp, 3): the point tokens' centres (relative attention)
+    point_shapes: torch.Tensor | None = None  # (B, Tp, 3, 3): their groups' covariance / trace
+    slot_regions: torch.Tensor | None = None  # (B, L, 2, 3, 3): each slot's stage's regions' mean group shape
 
 
 def pose_valid(
@@ -117,6 +120,48 @@ def unpack_poses(T: torch.Tensor, s_max: int) -> tuple[torch.Tensor, torch.Tenso
     return grid[..., 0, :, :], grid[..., 1:, :, :]
 
 
+SHAPE_ENTRIES = torch.tensor([(0, 0), (1, 1), (2, 2), (0, 1), (0, 2), (1, 2)])
+"""The entries of a symmetric 3x3 shape tensor the relative attention reads."""
+SHAPE_GAIN = 8.0
+"""The relative attention reads ``SHAPE_GAIN (R^T C R - I / 3)``: a cable clamp's patches differ
+from isotropic by 0.1 - 0.2 along against across its slot, scaled here to the order of the
+Fourier features beside them so that a zero-started projection learns it as fast."""
+
+
+def group_shapes(points: torch.Tensor, grouping: Grouping) -> torch.Tensor:
+    """``(B, T, 3, 3)``: the covariance of each token group's points about their mean, divided
+    by its trace (so only the patch's form counts, not its size or the point density); the
+    isotropic ``I / 3`` for a group of fewer than two points."""
+    B, T, k = grouping.neighbours.shape
+    nb = torch.gather(points, 1, grouping.neighbours.reshape(B, T * k, 1).expand(-1, -1, 3)).view(B, T, k, 3)
+    m = grouping.neighbour_mask[..., None].to(points.dtype)
+    count = m.sum(2, keepdim=True)
+    d = (nb - (nb * m).sum(2, keepdim=True) / count.clamp(min=1)) * m
+    cov = d.transpose(-1, -2) @ d  # (B, T, 3, 3)
+    trace = cov.diagonal(dim1=-2, dim2=-1).sum(-1)[..., None, None]
+    iso = torch.eye(3, dtype=points.dtype, device=points.device) / 3
+    ok = (count[..., 0, :, None] > 1) & (trace > 1e-12)
+    return torch.where(ok, cov / trace.clamp(min=1e-12), iso)
+
+
+def shape_entries(shape: torch.Tensor) -> torch.Tensor:
+    """``(..., 3, 3) -> (..., 6)``: ``SHAPE_GAIN (C - I / 3)`` at :data:`SHAPE_ENTRIES`."""
+    iso = torch.eye(3, dtype=shape.dtype, device=shape.device) / 3
+    return SHAPE_GAIN * (shape - iso)[..., SHAPE_ENTRIES[:, 0], SHAPE_ENTRIES[:, 1]]
+
+
+def region_shapes(cfg: PolicyConfig, shapes: torch.Tensor, token_mask: torch.Tensor) -> torch.Tensor:
+    """``(B, S, 2, 3, 3)``: the mean group shape ``(B, T, 3, 3)`` of each stage's o_manipulated and
+    o_env tokens (``I / 3`` for an empty region)."""
+    B = shapes.shape[0]
+    g, R = cfg.groups_per_region, cfg.num_regions
+    per = shapes[:, cfg.groups_all :].reshape(B, R, g, 3, 3)
+    m = token_mask[:, cfg.groups_all :].reshape(B, R, g, 1, 1).to(shapes.dtype)
+    iso = torch.eye(3, dtype=shapes.dtype, device=shapes.device) / 3
+    mean = (per * m).sum(2) / m.sum(2).clamp(min=1)
+    return torch.where(m.sum(2) > 0, mean, iso).view(B, cfg.s_max, 2, 3, 3)
+
+
 def pose_features(T: torch.Tensor) -> torch.Tensor:
     """``(..., 4, 4) -> (..., 9)``: translation and the first two rotation columns."""
     R = T[..., :3, :3]
@@ -124,7 +169,12 @@ def pose_features(T: torch.Tensor) -> torch.Tensor:
 
 
 def denoising_vector(
-    T: torch.Tensor, sigma_r: torch.Tensor, f_t: torch.Tensor, f_r: torch.Tensor, sigma_data: float
+    T: torch.Tensor,
+    sigma_r: torch.Tensor,
+    f_t: torch.Tensor,
+    f_r: torch.Tensor,
+    sigma_data: float,
+    body: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """The normalised denoising vector ``(..., 6)`` from the network's raw outputs.
 
@@ -138,12 +188,23 @@ def denoising_vector(
     ``log(R_s^T R_0) / sigma_r`` directly (a product of the input rotation with the one it must
     infer) does not train: on a memorisation task the rotation loss stays near 0.8 where this
     parameterisation reaches 0.1. Zero outputs give the zero vector (``R0_hat = R_s``).
+
+    ``body = (u, w)`` ``(..., 6)`` (with ``relative_attention`` or ``region_shape``) adds a correction in the noisy
+    pose's own frame: the translation vector gains ``R_s u`` and the estimate turns on the right,
+    ``R0_hat exp(c_out w)``. What relative attention reads is in that frame ("the slot runs 30 deg
+    to my left"), and so is the step it implies; the world-frame outputs would need it multiplied
+    by the pose's rotation first.
     """
     R_s = T[..., :3, :3]
     sigma = sigma_r[..., None, None].to(T.dtype)  # (B, N, 1, 1) against (B, N, L, 6)
     denom = torch.sqrt(sigma**2 + sigma_data**2)
-    six = (sigma_data**2 / denom**2) * rotmat_to_rot6d(R_s) + (sigma * sigma_data / denom) * f_r
-    v_r = so3_log(R_s.transpose(-1, -2) @ rot6d_to_rotmat(six)) / sigma
+    c_out = sigma * sigma_data / denom
+    six = (sigma_data**2 / denom**2) * rotmat_to_rot6d(R_s) + c_out * f_r
+    R0_hat = rot6d_to_rotmat(six)
+    if body is not None:
+        R0_hat = R0_hat @ so3_exp(c_out * body[..., 3:])
+        f_t = f_t + (R_s @ body[..., :3, None])[..., 0]
+    v_r = so3_log(R_s.transpose(-1, -2) @ R0_hat) / sigma
     return torch.cat((f_t, v_r), dim=-1)
 
 
@@ -174,11 +235,24 @@ class ComokPolicy(nn.Module):
             self.pose_position = nn.Linear(2 * 3 * cfg.fourier_bands, W)
             nn.init.zeros_(self.pose_position.weight)
             nn.init.zeros_(self.pose_position.bias)
+        self.region_in: nn.Linear | None = None
+        if cfg.region_shape:  # see PolicyConfig.region_shape; zero start keeps warm starts exact
+            self.region_in = nn.Linear(2 * len(SHAPE_ENTRIES), W)
+            nn.init.zeros_(self.region_in.weight)
+            nn.init.zeros_(self.region_in.bias)
         self.level_in = nn.Sequential(nn.Linear(2 * cfg.fourier_bands, W), nn.GELU(), nn.Linear(W, W))
-        self.decoder = nn.ModuleList(DecoderLayer(W, cfg.heads, cfg.mlp_ratio) for _ in range(cfg.decoder_layers))
+        relative_dim = 2 * 3 * cfg.fourier_bands + len(SHAPE_ENTRIES) if cfg.relative_attention else 0
+        self.decoder = nn.ModuleList(
+            DecoderLayer(W, cfg.heads, cfg.mlp_ratio, relative_dim) for _ in range(cfg.decoder_layers)
+        )
         self.out_norm, self.out = nn.LayerNorm(W), nn.Linear(W, 9)  # translation (3), rotation (6D)
         nn.init.zeros_(self.out.weight)  # start as the zero denoiser
         nn.init.zeros_(self.out.bias)
+        self.out_body: nn.Linear | None = None
+        if cfg.relative_attention or cfg.region_shape:  # the pose-frame correction of denoising_vector, zero start
+            self.out_body = nn.Linear(W, 6)
+            nn.init.zeros_(self.out_body.weight)
+            nn.init.zeros_(self.out_body.bias)
         slots = torch.arange(cfg.num_pose_tokens)
         self.register_buffer("slot_stage", slots // (1 + cfg.k_max), persistent=False)
         self.register_buffer("slot_index", slots % (1 + cfg.k_max), persistent=False)
@@ -215,7 +289,16 @@ class ComokPolicy(nn.Module):
         if cfg.stage_attention_mask:
             cross = cross & self.stage_allowed(point_tok.shape[1], text_tok.shape[1]).to(cross.device)
         kv = [layer.keys_values(tokens) for layer in self.decoder if isinstance(layer, DecoderLayer)]
-        return SceneMemory(tokens, kv, cross, context, valid)
+        centres, shapes, regions = None, None, None
+        if cfg.relative_attention or cfg.region_shape:
+            shapes = group_shapes(x.points, grouping)
+            if cfg.region_shape:
+                regions = region_shapes(cfg, shapes, grouping.token_mask)[:, self.slot_stage]
+        if cfg.relative_attention:
+            centres = torch.gather(x.points, 1, grouping.centre[..., None].expand(-1, -1, 3))
+        else:
+            shapes = None
+        return SceneMemory(tokens, kv, cross, context, valid, centres, shapes, regions)
 
     def stage_allowed(self, num_point_tokens: int, num_text_tokens: int) -> torch.Tensor:
         """``(L, T)``: slot of stage ``s`` may see whole-cloud tokens, text tokens and stage ``s``'s regions."""
@@ -229,6 +312,34 @@ class ComokPolicy(nn.Module):
         )
         assert len(source) == num_point_tokens + num_text_tokens
         return (source[None, :] == -1) | (source[None, :] == self.slot_stage.cpu()[:, None])
+
+    def region_features(self, memory: SceneMemory, T: torch.Tensor) -> torch.Tensor:
+        """``(B, N, L, 12)``: the shapes of each slot's stage's o_manipulated and o_env in the
+        pose's own frame, ``R^T C R`` (:func:`shape_entries` of each)."""
+        assert memory.slot_regions is not None
+        C = memory.slot_regions  # (B, L, 2, 3, 3)
+        R = T[..., :3, :3]
+        return shape_entries(torch.einsum("bnlji,bltjk,bnlkm->bnltim", R, C, R)).flatten(-2)
+
+    def relative_features(self, memory: SceneMemory, T: torch.Tensor) -> torch.Tensor:
+        """``(B, N * L, T_tokens, F)``: every point token seen from every pose's own frame: the
+        Fourier encoding of its centre ``R^T (c - t)`` and its group's shape ``R^T C R``
+        (:func:`group_shapes`, the entries :data:`SHAPE_ENTRIES`); zeros for the text tokens,
+        which have no place.
+
+        The shape is what tells a pose how a symmetric part lies *relative to its own axes*: a
+        slot floor patch elongated along the pose's x has a large ``xx`` entry whatever the
+        slot's yaw in the world. Averaged by attention over a region it stays that region's
+        second moment in the pose frame, which no average of point positions gives."""
+        assert memory.point_centres is not None and memory.point_shapes is not None
+        B, N, L = T.shape[:3]
+        R = T[..., :3, :3]
+        offset = memory.point_centres[:, None, None] - T[:, :, :, None, :3, 3]  # (B, N, L, Tp, 3)
+        local = torch.einsum("bnlji,bnlpj->bnlpi", R, offset)
+        shape = torch.einsum("bnlji,bpjk,bnlkm->bnlpim", R, memory.point_shapes, R)  # R^T C R
+        rel = torch.cat((fourier_features(local, self.cfg.fourier_bands), shape_entries(shape)), dim=-1).flatten(1, 2)
+        text = memory.tokens.shape[1] - rel.shape[2]
+        return torch.cat((rel, rel.new_zeros(B, N * L, text, rel.shape[-1])), dim=2)
 
     def forward(self, x: PolicyInputs, T: torch.Tensor, s: torch.Tensor) -> torch.Tensor:
         """Encode and denoise in one call (training; what DDP wraps). Shapes as :meth:`denoise`."""
@@ -245,12 +356,17 @@ class ComokPolicy(nn.Module):
         )
         if self.pose_position is not None:
             h = h + self.pose_position(fourier_features(T[..., :3, 3], self.cfg.fourier_bands))
+        if self.region_in is not None:
+            h = h + self.region_in(self.region_features(memory, T))
         cross = memory.cross_allowed
         if cross.shape[1] > 1:  # per-slot stage masks: repeat for every chain
             cross = cross.repeat(1, N, 1)
         self_allowed = memory.pose_valid[:, None, :]
+        rel = None if memory.point_centres is None else self.relative_features(memory, T)
         for layer, kv in zip(self.decoder, memory.kv, strict=True):
-            h = layer(h, self_allowed, kv, cross)
-        raw = self.out(self.out_norm(h))
+            h = layer(h, self_allowed, kv, cross, rel)
+        h = self.out_norm(h)
+        raw = self.out(h)
+        body = None if self.out_body is None else self.out_body(h)
         sigma_r = self.schedule.sigmas(s)[1]
-        return denoising_vector(T, sigma_r, raw[..., :3], raw[..., 3:], self.cfg.rotation_sigma_data)
+        return denoising_vector(T, sigma_r, raw[..., :3], raw[..., 3:], self.cfg.rotation_sigma_data, body)

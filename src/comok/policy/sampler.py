@@ -54,8 +54,13 @@ def select_slots(memory: SceneMemory, slots: torch.Tensor) -> SceneMemory:
     cross = memory.cross_allowed
     if cross.shape[1] > 1:
         cross = cross[:, slots]
+    regions = None if memory.slot_regions is None else memory.slot_regions[:, slots]
     return replace(
-        memory, cross_allowed=cross, pose_context=memory.pose_context[:, slots], pose_valid=memory.pose_valid[:, slots]
+        memory,
+        cross_allowed=cross,
+        pose_context=memory.pose_context[:, slots],
+        pose_valid=memory.pose_valid[:, slots],
+        slot_regions=regions,
     )
 
 

@@ -1,0 +1,45 @@
+"""Pure helpers of the benchmark scripts (the scripts themselves run models and worlds)."""
+
+from __future__ import annotations
+
+import importlib.util
+import math
+from pathlib import Path
+from types import ModuleType
+
+import numpy as np
+
+BENCHMARKS = Path(__file__).parents[1] / "benchmarks"
+
+
+def load(name: str) -> ModuleType:
+    spec = importlib.util.spec_from_file_location(name, BENCHMARKS / f"{name}.py")
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def frame(x: float, y: float, yaw: float) -> np.ndarray:
+    T = np.eye(4)
+    T[:2, :2] = [[math.cos(yaw), -math.sin(yaw)], [math.sin(yaw), math.cos(yaw)]]
+    T[:2, 3] = (x, y)
+    return T
+
+
+def test_cable_placement_figures_a_ring_and_the_slot() -> None:
+    placement = load("cable_candidates").placement
+    e, slot = 0.04, math.radians(30.0)  # the slot's ends 4 cm either side of (0.5, 0.1) along 30 deg
+    c = np.array([0.5, 0.1])
+    ends = [c - e * np.array([math.cos(slot), math.sin(slot)]), c + e * np.array([math.cos(slot), math.sin(slot)])]
+    truth = np.stack([frame(*ends[0], slot), frame(*ends[1], slot + math.pi)])  # each points into the slot
+    # candidates on the ring, each pointing at the centre, at angles 0, 10, 70, 100 deg from the slot
+    offsets = np.radians([0.0, 10.0, 70.0, 100.0])
+    cands = np.stack([frame(*(c - e * np.array([math.cos(slot + a), math.sin(slot + a)])), slot + a) for a in offsets])
+    got = placement(cands, truth)
+    assert np.allclose(got["ring_mm"], 40.0) and np.allclose(got["end_mm"], 40.0)
+    assert np.allclose(got["facing_deg"], 0.0, atol=1e-6)
+    assert np.allclose(got["yaw_deg"], [0.0, 10.0, 70.0, 80.0])  # the slot is an axis: 100 deg is 80 from it
+    # a frame at the centre's other side, facing away: 180 deg
+    away = placement(np.stack([frame(*(c + np.array([0.0, 0.02])), math.pi / 2)]), truth)
+    assert np.allclose(away["facing_deg"], 180.0)
