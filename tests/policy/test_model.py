@@ -203,6 +203,18 @@ def test_denoising_vector_uses_the_schedules_rotation_noise(power: float) -> Non
     assert ComokPolicy(replace(TINY, rotation_power=power)).schedule == schedule
 
 
+def assert_padding_invisible(m: ComokPolicy, x: PolicyInputs, T: torch.Tensor, s: torch.Tensor) -> None:
+    """Padded pose slots and masked points change no real output of ``m``."""
+    v = run(m, x, T, s)
+    T2 = T.clone()
+    T2[:, :, list(PADDED_SLOTS)] = se3.random_se3(B, N, len(PADDED_SLOTS), translation_std=3.0)
+    real = list(REAL_SLOTS)
+    assert torch.allclose(run(m, x, T2, s)[:, :, real], v[:, :, real], atol=1e-6)
+    points = x.points.clone()
+    points[~x.point_mask] = 5.0 * torch.randn(int((~x.point_mask).sum()), 3)
+    assert torch.allclose(run(m, replace(x, points=points), T, s), v, atol=1e-6)
+
+
 def randomise_relative(m: ComokPolicy, seed: int = 3) -> None:
     """Give the (zero-started) relative-attention projections random weights."""
     gen = torch.Generator().manual_seed(seed)
@@ -289,7 +301,7 @@ def test_relative_features_see_points_from_the_pose() -> None:
     tok = tokens[:1, :1]
     one = SceneMemory(tok, [], allowed[:1, :, :1], tok, tok[..., 0] > 0, centres[:1, :1], line)
     entries = m.relative_features(one, yaw.expand(1, 1, 1, 4, 4))[0, 0, 0, -6:]
-    from comok.policy.model import SHAPE_GAIN
+    from comok.policy.pointcloud import SHAPE_GAIN
 
     pose_frame = torch.tensor([0.0, 1.0, 0.0, 0.0, 0.0, 0.0], dtype=f64)  # (xx, yy, zz, xy, xz, yz)
     expected = SHAPE_GAIN * (pose_frame - torch.tensor([1, 1, 1, 0, 0, 0]) / 3)
@@ -297,8 +309,7 @@ def test_relative_features_see_points_from_the_pose() -> None:
 
 
 def test_group_shapes_are_trace_normalised_covariances() -> None:
-    from comok.policy.model import group_shapes
-    from comok.policy.pointcloud import Grouping
+    from comok.policy.pointcloud import Grouping, group_shapes
 
     gen = torch.Generator().manual_seed(8)
     stretch = torch.tensor([3.0, 1.0, 0.1], dtype=torch.float64)
@@ -317,14 +328,7 @@ def test_relative_attention_keeps_padding_invisible(reference: Reference) -> Non
     _, x, T, s, _ = reference
     m = model(replace(TINY, relative_attention=True))
     randomise_relative(m)
-    v = run(m, x, T, s)
-    T2 = T.clone()
-    T2[:, :, list(PADDED_SLOTS)] = se3.random_se3(B, N, len(PADDED_SLOTS), translation_std=3.0)
-    real = list(REAL_SLOTS)
-    assert torch.allclose(run(m, x, T2, s)[:, :, real], v[:, :, real], atol=1e-6)
-    points = x.points.clone()
-    points[~x.point_mask] = 5.0 * torch.randn(int((~x.point_mask).sum()), 3)
-    assert torch.allclose(run(m, replace(x, points=points), T, s), v, atol=1e-6)
+    assert_padding_invisible(m, x, T, s)
 
 
 def test_denoising_vector_body_term_acts_in_the_pose_frame() -> None:
@@ -352,16 +356,8 @@ def test_region_shape_starts_as_the_model_without_it_and_reads_the_region(refere
     with torch.no_grad():
         assert shaped.region_in is not None
         shaped.region_in.weight.normal_(generator=torch.Generator().manual_seed(2))
-    v2 = run(shaped, x, T, s)
-    assert not torch.allclose(v2, v, atol=1e-4)
-    # padding stays invisible: padded slots and masked points
-    T2 = T.clone()
-    T2[:, :, list(PADDED_SLOTS)] = se3.random_se3(B, N, len(PADDED_SLOTS), translation_std=3.0)
-    real = list(REAL_SLOTS)
-    assert torch.allclose(run(shaped, x, T2, s)[:, :, real], v2[:, :, real], atol=1e-6)
-    points = x.points.clone()
-    points[~x.point_mask] = 5.0 * torch.randn(int((~x.point_mask).sum()), 3)
-    assert torch.allclose(run(shaped, replace(x, points=points), T, s), v2, atol=1e-6)
+    assert not torch.allclose(run(shaped, x, T, s), v, atol=1e-4)
+    assert_padding_invisible(shaped, x, T, s)
 
 
 def test_region_features_turn_with_the_pose_and_not_with_the_scene() -> None:
@@ -387,7 +383,7 @@ def test_region_features_turn_with_the_pose_and_not_with_the_scene() -> None:
 
 
 def test_region_shapes_average_each_regions_tokens() -> None:
-    from comok.policy.model import region_shapes
+    from comok.policy.pointcloud import region_shapes
 
     cfg = TINY
     T = cfg.groups_all + cfg.num_regions * cfg.groups_per_region

@@ -57,7 +57,7 @@ class PolicyConfig:
             function at the first step.
         region_shape: Each pose token also gets the shape of its stage's two regions
             (o_manipulated, o_env) seen from its own frame: ``R^T C R`` of the region's mean
-            group covariance ``C`` (:func:`comok.policy.model.group_shapes`). The mean is a
+            group covariance ``C`` (:func:`comok.policy.pointcloud.group_shapes`). The mean is a
             region's second moment: it names a clamp's slot axis (a linear read-out gives it to
             4 - 5 deg on held-out clamps) where the point positions cannot, and in the pose's
             frame it says directly how far the pose is turned from it. Zero start, like

@@ -38,7 +38,16 @@ from comok.geometry.so3 import rot6d_to_rotmat, rotmat_to_rot6d, so3_exp, so3_lo
 from comok.policy.config import PolicyConfig
 from comok.policy.diffusion import NoiseSchedule
 from comok.policy.layers import DecoderLayer, EncoderLayer
-from comok.policy.pointcloud import Grouping, PointTokenizer, fourier_features, make_grouping
+from comok.policy.pointcloud import (
+    SHAPE_ENTRIES,
+    Grouping,
+    PointTokenizer,
+    fourier_features,
+    group_shapes,
+    make_grouping,
+    region_shapes,
+    shape_entries,
+)
 
 
 @dataclass
@@ -120,48 +129,6 @@ def unpack_poses(T: torch.Tensor, s_max: int) -> tuple[torch.Tensor, torch.Tenso
     return grid[..., 0, :, :], grid[..., 1:, :, :]
 
 
-SHAPE_ENTRIES = torch.tensor([(0, 0), (1, 1), (2, 2), (0, 1), (0, 2), (1, 2)])
-"""The entries of a symmetric 3x3 shape tensor the relative attention reads."""
-SHAPE_GAIN = 8.0
-"""The relative attention reads ``SHAPE_GAIN (R^T C R - I / 3)``: a cable clamp's patches differ
-from isotropic by 0.1 - 0.2 along against across its slot, scaled here to the order of the
-Fourier features beside them so that a zero-started projection learns it as fast."""
-
-
-def group_shapes(points: torch.Tensor, grouping: Grouping) -> torch.Tensor:
-    """``(B, T, 3, 3)``: the covariance of each token group's points about their mean, divided
-    by its trace (so only the patch's form counts, not its size or the point density); the
-    isotropic ``I / 3`` for a group of fewer than two points."""
-    B, T, k = grouping.neighbours.shape
-    nb = torch.gather(points, 1, grouping.neighbours.reshape(B, T * k, 1).expand(-1, -1, 3)).view(B, T, k, 3)
-    m = grouping.neighbour_mask[..., None].to(points.dtype)
-    count = m.sum(2, keepdim=True)
-    d = (nb - (nb * m).sum(2, keepdim=True) / count.clamp(min=1)) * m
-    cov = d.transpose(-1, -2) @ d  # (B, T, 3, 3)
-    trace = cov.diagonal(dim1=-2, dim2=-1).sum(-1)[..., None, None]
-    iso = torch.eye(3, dtype=points.dtype, device=points.device) / 3
-    ok = (count[..., 0, :, None] > 1) & (trace > 1e-12)
-    return torch.where(ok, cov / trace.clamp(min=1e-12), iso)
-
-
-def shape_entries(shape: torch.Tensor) -> torch.Tensor:
-    """``(..., 3, 3) -> (..., 6)``: ``SHAPE_GAIN (C - I / 3)`` at :data:`SHAPE_ENTRIES`."""
-    iso = torch.eye(3, dtype=shape.dtype, device=shape.device) / 3
-    return SHAPE_GAIN * (shape - iso)[..., SHAPE_ENTRIES[:, 0], SHAPE_ENTRIES[:, 1]]
-
-
-def region_shapes(cfg: PolicyConfig, shapes: torch.Tensor, token_mask: torch.Tensor) -> torch.Tensor:
-    """``(B, S, 2, 3, 3)``: the mean group shape ``(B, T, 3, 3)`` of each stage's o_manipulated and
-    o_env tokens (``I / 3`` for an empty region)."""
-    B = shapes.shape[0]
-    g, R = cfg.groups_per_region, cfg.num_regions
-    per = shapes[:, cfg.groups_all :].reshape(B, R, g, 3, 3)
-    m = token_mask[:, cfg.groups_all :].reshape(B, R, g, 1, 1).to(shapes.dtype)
-    iso = torch.eye(3, dtype=shapes.dtype, device=shapes.device) / 3
-    mean = (per * m).sum(2) / m.sum(2).clamp(min=1)
-    return torch.where(m.sum(2) > 0, mean, iso).view(B, cfg.s_max, 2, 3, 3)
-
-
 def pose_features(T: torch.Tensor) -> torch.Tensor:
     """``(..., 4, 4) -> (..., 9)``: translation and the first two rotation columns."""
     R = T[..., :3, :3]
@@ -189,11 +156,11 @@ def denoising_vector(
     infer) does not train: on a memorisation task the rotation loss stays near 0.8 where this
     parameterisation reaches 0.1. Zero outputs give the zero vector (``R0_hat = R_s``).
 
-    ``body = (u, w)`` ``(..., 6)`` (with ``relative_attention`` or ``region_shape``) adds a correction in the noisy
-    pose's own frame: the translation vector gains ``R_s u`` and the estimate turns on the right,
-    ``R0_hat exp(c_out w)``. What relative attention reads is in that frame ("the slot runs 30 deg
-    to my left"), and so is the step it implies; the world-frame outputs would need it multiplied
-    by the pose's rotation first.
+    ``body = (u, w)`` ``(..., 6)`` (with ``relative_attention`` or ``region_shape``) adds a
+    correction in the noisy pose's own frame: the translation vector gains ``R_s u`` and the
+    estimate turns on the right, ``R0_hat exp(c_out w)``. What those options read is in that
+    frame ("the slot runs 30 deg to my left"), and so is the step it implies; the world-frame
+    outputs would need it multiplied by the pose's rotation first.
     """
     R_s = T[..., :3, :3]
     sigma = sigma_r[..., None, None].to(T.dtype)  # (B, N, 1, 1) against (B, N, L, 6)
@@ -289,16 +256,17 @@ class ComokPolicy(nn.Module):
         if cfg.stage_attention_mask:
             cross = cross & self.stage_allowed(point_tok.shape[1], text_tok.shape[1]).to(cross.device)
         kv = [layer.keys_values(tokens) for layer in self.decoder if isinstance(layer, DecoderLayer)]
-        centres, shapes, regions = None, None, None
-        if cfg.relative_attention or cfg.region_shape:
-            shapes = group_shapes(x.points, grouping)
-            if cfg.region_shape:
-                regions = region_shapes(cfg, shapes, grouping.token_mask)[:, self.slot_stage]
-        if cfg.relative_attention:
-            centres = torch.gather(x.points, 1, grouping.centre[..., None].expand(-1, -1, 3))
-        else:
-            shapes = None
+        shapes = group_shapes(x.points, grouping) if cfg.relative_attention or cfg.region_shape else None
+        regions = None
+        if cfg.region_shape:
+            assert shapes is not None
+            regions = region_shapes(cfg, shapes, grouping.token_mask)[:, self.slot_stage]
+        if not cfg.relative_attention:
+            return SceneMemory(tokens, kv, cross, context, valid, slot_regions=regions)
+        centres = torch.gather(x.points, 1, grouping.centre[..., None].expand(-1, -1, 3))
         return SceneMemory(tokens, kv, cross, context, valid, centres, shapes, regions)
+        centres = torch.gather(x.points, 1, grouping.centre[..., None].expand(-1, -1, 3))
+        return SceneMemory(tokens, kv, cross, context, valid, centres, shapes, regions if cfg.region_shape else None)
 
     def stage_allowed(self, num_point_tokens: int, num_text_tokens: int) -> torch.Tensor:
         """``(L, T)``: slot of stage ``s`` may see whole-cloud tokens, text tokens and stage ``s``'s regions."""

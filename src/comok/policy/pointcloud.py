@@ -153,3 +153,46 @@ class PointTokenizer(nn.Module):
             + self.source(source)[None]
         )
         return tokens, grouping.token_mask
+
+
+SHAPE_ENTRIES = torch.tensor([(0, 0), (1, 1), (2, 2), (0, 1), (0, 2), (1, 2)])
+"""The entries of a symmetric 3x3 shape tensor the network reads."""
+SHAPE_GAIN = 8.0
+"""The network reads shapes as ``SHAPE_GAIN (R^T C R - I / 3)`` (:func:`shape_entries`): a cable
+clamp's patches differ from isotropic by 0.1 - 0.2 along against across its slot, scaled here to
+the order of the Fourier features beside them so that a zero-started projection learns it as
+fast."""
+
+
+def group_shapes(points: torch.Tensor, grouping: Grouping) -> torch.Tensor:
+    """``(B, T, 3, 3)``: the covariance of each token group's points about their mean, divided
+    by its trace (so only the patch's form counts, not its size or the point density); the
+    isotropic ``I / 3`` for a group of fewer than two points."""
+    B, T, k = grouping.neighbours.shape
+    nb = torch.gather(points, 1, grouping.neighbours.reshape(B, T * k, 1).expand(-1, -1, 3)).view(B, T, k, 3)
+    m = grouping.neighbour_mask[..., None].to(points.dtype)
+    count = m.sum(2, keepdim=True)
+    d = (nb - (nb * m).sum(2, keepdim=True) / count.clamp(min=1)) * m
+    cov = d.transpose(-1, -2) @ d  # (B, T, 3, 3)
+    trace = cov.diagonal(dim1=-2, dim2=-1).sum(-1)[..., None, None]
+    iso = torch.eye(3, dtype=points.dtype, device=points.device) / 3
+    ok = (count[..., 0, :, None] > 1) & (trace > 1e-12)
+    return torch.where(ok, cov / trace.clamp(min=1e-12), iso)
+
+
+def shape_entries(shape: torch.Tensor) -> torch.Tensor:
+    """``(..., 3, 3) -> (..., 6)``: ``SHAPE_GAIN (C - I / 3)`` at :data:`SHAPE_ENTRIES`."""
+    iso = torch.eye(3, dtype=shape.dtype, device=shape.device) / 3
+    return SHAPE_GAIN * (shape - iso)[..., SHAPE_ENTRIES[:, 0], SHAPE_ENTRIES[:, 1]]
+
+
+def region_shapes(cfg: PolicyConfig, shapes: torch.Tensor, token_mask: torch.Tensor) -> torch.Tensor:
+    """``(B, S, 2, 3, 3)``: the mean group shape ``(B, T, 3, 3)`` of each stage's o_manipulated and
+    o_env tokens (``I / 3`` for an empty region)."""
+    B = shapes.shape[0]
+    g, R = cfg.groups_per_region, cfg.num_regions
+    per = shapes[:, cfg.groups_all :].reshape(B, R, g, 3, 3)
+    m = token_mask[:, cfg.groups_all :].reshape(B, R, g, 1, 1).to(shapes.dtype)
+    iso = torch.eye(3, dtype=shapes.dtype, device=shapes.device) / 3
+    mean = (per * m).sum(2) / m.sum(2).clamp(min=1)
+    return torch.where(m.sum(2) > 0, mean, iso).view(B, cfg.s_max, 2, 3, 3)
