@@ -129,6 +129,12 @@ def unpack_poses(T: torch.Tensor, s_max: int) -> tuple[torch.Tensor, torch.Tenso
     return grid[..., 0, :, :], grid[..., 1:, :, :]
 
 
+def in_pose_frame(R: torch.Tensor, C: torch.Tensor) -> torch.Tensor:
+    """``R^T C R``: world-frame tensors ``C (..., 3, 3)`` seen from poses with rotations ``R``
+    (broadcast against each other)."""
+    return R.transpose(-1, -2) @ C @ R
+
+
 def pose_features(T: torch.Tensor) -> torch.Tensor:
     """``(..., 4, 4) -> (..., 9)``: translation and the first two rotation columns."""
     R = T[..., :3, :3]
@@ -285,9 +291,8 @@ class ComokPolicy(nn.Module):
         """``(B, N, L, 12)``: the shapes of each slot's stage's o_manipulated and o_env in the
         pose's own frame, ``R^T C R`` (:func:`shape_entries` of each)."""
         assert memory.slot_regions is not None
-        C = memory.slot_regions  # (B, L, 2, 3, 3)
-        R = T[..., :3, :3]
-        return shape_entries(torch.einsum("bnlji,bltjk,bnlkm->bnltim", R, C, R)).flatten(-2)
+        C = memory.slot_regions[:, None]  # (B, 1, L, 2, 3, 3)
+        return shape_entries(in_pose_frame(T[..., None, :3, :3], C)).flatten(-2)
 
     def relative_features(self, memory: SceneMemory, T: torch.Tensor) -> torch.Tensor:
         """``(B, N * L, T_tokens, F)``: every point token seen from every pose's own frame: the
@@ -304,7 +309,7 @@ class ComokPolicy(nn.Module):
         R = T[..., :3, :3]
         offset = memory.point_centres[:, None, None] - T[:, :, :, None, :3, 3]  # (B, N, L, Tp, 3)
         local = torch.einsum("bnlji,bnlpj->bnlpi", R, offset)
-        shape = torch.einsum("bnlji,bpjk,bnlkm->bnlpim", R, memory.point_shapes, R)  # R^T C R
+        shape = in_pose_frame(R[..., None, :, :], memory.point_shapes[:, None, None])  # (B, N, L, Tp, 3, 3)
         rel = torch.cat((fourier_features(local, self.cfg.fourier_bands), shape_entries(shape)), dim=-1).flatten(1, 2)
         text = memory.tokens.shape[1] - rel.shape[2]
         return torch.cat((rel, rel.new_zeros(B, N * L, text, rel.shape[-1])), dim=2)

@@ -114,6 +114,12 @@ def make_grouping(cfg: PolicyConfig, points: torch.Tensor, point_mask: torch.Ten
     )
 
 
+def group_points(points: torch.Tensor, grouping: Grouping) -> torch.Tensor:
+    """``(B, T, k, 3)``: the neighbours of every token group, gathered from ``points (B, P, 3)``."""
+    B, T, k = grouping.neighbours.shape
+    return torch.gather(points, 1, grouping.neighbours.reshape(B, T * k, 1).expand(-1, -1, 3)).view(B, T, k, 3)
+
+
 class PointTokenizer(nn.Module):
     """``(points (B, P, 3), grouping) -> (tokens (B, T, width), token_mask (B, T))``.
 
@@ -131,9 +137,8 @@ class PointTokenizer(nn.Module):
 
     def forward(self, points: torch.Tensor, grouping: Grouping) -> tuple[torch.Tensor, torch.Tensor]:
         cfg = self.cfg
-        B, T, k = grouping.neighbours.shape
         centres = torch.gather(points, 1, grouping.centre[..., None].expand(-1, -1, 3))
-        nb = torch.gather(points, 1, grouping.neighbours.reshape(B, T * k, 1).expand(-1, -1, 3)).view(B, T, k, 3)
+        nb = group_points(points, grouping)
         h = self.local((nb - centres[:, :, None]) / cfg.group_scale)  # (B, T, k, 64)
         nmask = grouping.neighbour_mask[..., None]
         h_max = h.masked_fill(~nmask, torch.finfo(h.dtype).min).amax(2)
@@ -168,8 +173,7 @@ def group_shapes(points: torch.Tensor, grouping: Grouping) -> torch.Tensor:
     """``(B, T, 3, 3)``: the covariance of each token group's points about their mean, divided
     by its trace (so only the patch's form counts, not its size or the point density); the
     isotropic ``I / 3`` for a group of fewer than two points."""
-    B, T, k = grouping.neighbours.shape
-    nb = torch.gather(points, 1, grouping.neighbours.reshape(B, T * k, 1).expand(-1, -1, 3)).view(B, T, k, 3)
+    nb = group_points(points, grouping)
     m = grouping.neighbour_mask[..., None].to(points.dtype)
     count = m.sum(2, keepdim=True)
     d = (nb - (nb * m).sum(2, keepdim=True) / count.clamp(min=1)) * m
