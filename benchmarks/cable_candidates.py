@@ -13,6 +13,11 @@ slot's two ends:
   candidate with a random yaw scores 45 in the median), and ``yaw_within_15``: the share within
   15 deg (random: 1/6).
 
+Per scene, also ``canonical_axis_deg``: the yaw [deg] of the frame the network sees the scene in
+with ``PolicyConfig.canonical_yaw`` (``ComokPolicy.scene_turn``: the clamp's mean group shape's
+principal horizontal axis, whatever the model's own setting) to the nearer slot direction, and
+``canonical_within_10``, the share within 10 deg.
+
 A candidate set with ``ring_mm`` near ``end_mm``, small ``facing_deg`` and a random ``yaw_deg``
 lies on a ring around the slot, each frame pointing at its centre from a random side
 (``docs/policy.md``, "Where a pose's place comes from").
@@ -47,17 +52,30 @@ def placement(candidates: np.ndarray, truth: np.ndarray) -> dict[str, np.ndarray
     ring = np.linalg.norm(to_centre, axis=1)
     x = candidates[:, :2, 0] / np.linalg.norm(candidates[:, :2, 0], axis=1, keepdims=True)
     facing = np.degrees(np.arccos(np.clip((x * to_centre).sum(1) / np.maximum(ring, 1e-9), -1.0, 1.0)))
-    yaw, yaw_true = (np.arctan2(T[:, 1, 0], T[:, 0, 0]) for T in (candidates, truth))
-    # the slot's direction is an axis: compare doubled angles, then halve
-    yaw_err = np.degrees(np.abs(np.angle(np.exp(2j * (yaw[:, None] - yaw_true[None])))) / 2).min(1)
     end = np.linalg.norm(truth[:, :2, 3] - centre, axis=1)
-    return {"ring_mm": 1000 * ring, "end_mm": 1000 * end, "facing_deg": facing, "yaw_deg": yaw_err}
+    return {
+        "ring_mm": 1000 * ring,
+        "end_mm": 1000 * end,
+        "facing_deg": facing,
+        "yaw_deg": yaw_to_axis(candidates, truth),
+    }
+
+
+def yaw_to_axis(frames: np.ndarray, truth: np.ndarray) -> np.ndarray:
+    """Per frame ``(N, 4, 4)`` (its x axis), the yaw [deg] to the nearest of the true frames'
+    ``(G, 4, 4)`` x axes taken as axes (0 - 90)."""
+    yaw, yaw_true = (np.arctan2(T[:, 1, 0], T[:, 0, 0]) for T in (frames, truth))
+    # the slot's direction is an axis: compare doubled angles, then halve
+    err: np.ndarray = np.degrees(np.abs(np.angle(np.exp(2j * (yaw[:, None] - yaw_true[None])))) / 2).min(1)
+    return err
 
 
 def measure(model: str, data: list[str], scenes: int, candidates: int) -> dict[str, Any]:
     from comok.data.loader import collate
     from comok.policy.checkpoint import load_policy
     from comok.policy.evaluate import eval_dataset, task_indices
+    from comok.policy.objective import inputs_from_batch
+    from comok.policy.pointcloud import make_grouping
     from comok.policy.predict import predict_batch
     from comok.policy.sampler import SamplerConfig
 
@@ -67,17 +85,22 @@ def measure(model: str, data: list[str], scenes: int, candidates: int) -> dict[s
     sampler = SamplerConfig(num_candidates=candidates)
     for i in tqdm(task_indices(dataset, "cable_insertion", scenes), desc=model, leave=False):
         record = dataset.record(i)
-        chains = predict_batch(policy, collate([dataset[i]]), [record.stage_manipulated], sampler,
-                               torch.Generator().manual_seed(i))[0]  # fmt: skip
-        figures = placement(
-            np.stack([c.stages[-1].T_action_seq[-1] for c in chains]),
-            np.stack([c.stages[-1].T_action_seq[-1] for c in record.chains]),
-        )
+        batch = collate([dataset[i]])
+        chains = predict_batch(policy, batch, [record.stage_manipulated], sampler, torch.Generator().manual_seed(i))[0]
+        truth = np.stack([c.stages[-1].T_action_seq[-1] for c in record.chains])
+        figures = placement(np.stack([c.stages[-1].T_action_seq[-1] for c in chains]), truth)
+        x = inputs_from_batch(batch, policy.texts)
+        turn = np.eye(4)[None]
+        with torch.no_grad():
+            grouping = make_grouping(policy.model.cfg, x.points, x.point_mask, x.regions)
+            turn[0, :3, :3] = policy.model.scene_turn(x, grouping)[0].numpy()
+        figures["canonical_axis_deg"] = yaw_to_axis(turn, truth)
         for key, values in figures.items():
             found.setdefault(key, []).extend(values.tolist())
     out: dict[str, Any] = {k: float(np.median(v)) for k, v in found.items()}
     out["ring_mm_p10_p90"] = [float(np.percentile(found["ring_mm"], q)) for q in (10, 90)]
     out["yaw_within_15"] = float(np.mean(np.asarray(found["yaw_deg"]) < 15))
+    out["canonical_within_10"] = float(np.mean(np.asarray(found["canonical_axis_deg"]) < 10))
     return out
 
 

@@ -43,3 +43,10 @@ def test_cable_placement_figures_a_ring_and_the_slot() -> None:
     # a frame at the centre's other side, facing away: 180 deg
     away = placement(np.stack([frame(*(c + np.array([0.0, 0.02])), math.pi / 2)]), truth)
     assert np.allclose(away["facing_deg"], 180.0)
+
+
+def test_yaw_to_axis_treats_the_true_frames_as_axes() -> None:
+    yaw_to_axis = load("cable_candidates").yaw_to_axis
+    truth = np.stack([frame(0.0, 0.0, math.radians(20.0))])
+    frames = np.stack([frame(1.0, 2.0, math.radians(a)) for a in (20.0, 35.0, 200.0, -60.0, 110.0)])
+    assert np.allclose(yaw_to_axis(frames, truth), [0.0, 15.0, 0.0, 80.0, 90.0])

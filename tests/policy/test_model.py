@@ -11,6 +11,7 @@ from comok.errors import InvalidInputError
 from comok.geometry import se3
 from comok.policy.config import PolicyConfig
 from comok.policy.model import ComokPolicy, PolicyInputs, denoising_vector, pack_poses, pose_valid, unpack_poses
+from comok.policy.pointcloud import make_grouping
 from tests.policy.synthetic import PADDED_SLOTS, REAL_SLOTS, TINY, random_inputs, randomise_output_layer
 
 B, N = 2, 3
@@ -398,3 +399,56 @@ def test_region_shapes_average_each_regions_tokens() -> None:
     assert torch.allclose(out[0, 0, 0], shapes[0, cfg.groups_all + 1 : cfg.groups_all + g].mean(0))
     assert torch.allclose(out[0, 0, 1], torch.eye(3) / 3)
     assert torch.allclose(out[0, 1, 0], shapes[0, cfg.groups_all + 2 * g : cfg.groups_all + 3 * g].mean(0))
+
+
+def test_canonical_yaw_names_the_principal_horizontal_axis() -> None:
+    from comok.policy.pointcloud import canonical_yaw
+
+    for angle in (-1.2, -0.3, 0.0, 0.7, 1.5):
+        axis = torch.tensor([torch.cos(torch.tensor(angle)), torch.sin(torch.tensor(angle)), 0.0])
+        side = torch.tensor([-axis[1], axis[0], 0.0])
+        up = torch.tensor([0, 0, 1.0])
+        shape = 0.5 * torch.outer(axis, axis) + 0.2 * torch.outer(side, side) + 0.3 * torch.outer(up, up)
+        R = canonical_yaw(shape)
+        assert torch.allclose(R @ R.T, torch.eye(3), atol=1e-6) and torch.isclose(torch.det(R), torch.tensor(1.0))
+        assert torch.isclose((R[:, 0] @ axis).abs(), torch.tensor(1.0), atol=1e-6)  # x along the axis, either way
+        assert torch.allclose(R[2], torch.tensor([0, 0, 1.0]))  # a turn about z
+        # the shape seen from the frame is diagonal in xy, the long side first
+        seen = R.T @ shape @ R
+        assert abs(float(seen[0, 1])) < 1e-6 and float(seen[0, 0]) > float(seen[1, 1])
+    assert torch.allclose(canonical_yaw(torch.eye(3) / 3), torch.eye(3))  # isotropic: no turn
+
+
+Turned = tuple[PolicyInputs, torch.Tensor, torch.Tensor]
+
+
+def turned_about_z(x: PolicyInputs, T: torch.Tensor, angle: torch.Tensor) -> Turned:
+    """The scenes and their poses turned about the vertical by ``angle (B,)`` [rad]; and the turns ``(B, 3, 3)``."""
+    c, s_, z, o = angle.cos(), angle.sin(), torch.zeros_like(angle), torch.ones_like(angle)
+    Rz = torch.stack((torch.stack((c, -s_, z), -1), torch.stack((s_, c, z), -1), torch.stack((z, z, o), -1)), -2)
+    T2 = T.clone()
+    T2[..., :3, :] = Rz[:, None, None] @ T[..., :3, :]
+    return replace(x, points=x.points @ Rz.transpose(-1, -2)), T2, Rz
+
+
+def test_canonical_yaw_makes_the_model_invariant_to_turning_the_scene(reference: Reference) -> None:
+    """Scene and poses turned together about the vertical: the translation part of the vector
+    turns with them and the rotation part (each pose's own frame) stays; without the option the
+    network is not invariant. Turns stay off the half-turn cut of the axis angle."""
+    from comok.policy.trainer import load_extended
+
+    m, x, T, s, v = reference
+    canon = ComokPolicy(replace(TINY, canonical_yaw=True)).eval()
+    load_extended(canon, m)
+    with torch.no_grad():
+        grouping = make_grouping(TINY, x.points, x.point_mask, x.regions)
+        turn = canon.scene_turn(x, grouping)
+    seen = torch.atan2(turn[:, 1, 0], turn[:, 0, 0])  # in (-pi/2, pi/2]
+    angle = torch.where(seen < 0.5, torch.tensor(0.6), torch.tensor(-0.6))
+    x2, T2, Rz = turned_about_z(x, T, angle)
+    v_c, v_c2 = run(canon, x, T, s), run(canon, x2, T2, s)
+    assert torch.allclose(v_c2[..., :3], (Rz[:, None, None] @ v_c[..., :3, None])[..., 0], atol=1e-4)
+    assert torch.allclose(v_c2[..., 3:], v_c[..., 3:], atol=1e-4)
+    v2 = run(m, x2, T2, s)
+    assert not torch.allclose(v2[..., 3:], v[..., 3:], atol=1e-3)
+    assert_padding_invisible(canon, x, T, s)

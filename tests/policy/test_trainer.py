@@ -135,9 +135,10 @@ def test_resume_can_move_the_end_of_the_run(runs: Runs, tmp_path: Path, monkeypa
 def test_init_starts_a_new_run_from_a_model(runs: Runs, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setattr(text_module, "_MODEL", FakeSentenceModel())
     source = load_policy(runs.whole)
-    # the source model's own sizes win; extensions (pose_fourier, relative_attention, region_shape) may be added,
-    # the schedule's rotation power changed
-    on = {"pose_fourier": True, "relative_attention": True, "region_shape": True, "rotation_power": 0.5}
+    # the source model's own sizes win; extensions (pose_fourier, relative_attention, region_shape, canonical_yaw)
+    # may be added, the schedule's rotation power changed
+    on = {"pose_fourier": True, "relative_attention": True, "region_shape": True, "canonical_yaw": True,
+          "rotation_power": 0.5}  # fmt: skip
     other_policy = dataclasses.replace(TINY, width=2 * TINY.width, **on)
     # one step at a vanishing learning rate: the weights stay the source's EMA weights
     still = dataclasses.replace(CONFIG.train, steps=1, lr=1e-12, warmup=1)
@@ -209,10 +210,11 @@ def test_configs_in_the_repository_load(name: str) -> None:
     cfg = load_run_config(Path(__file__).parents[2] / "configs" / name)  # validates every section
     # what docs/policy.md says of them
     assert cfg.policy.pose_fourier == name.startswith("finetune")
-    later = ("finetune_keypoint.json", "finetune_rotation.json", "finetune_relative.json")
+    later = ("finetune_keypoint.json", "finetune_rotation.json", "finetune_relative.json", "finetune_canonical.json")
     assert (cfg.train.affordance_weight > 1) == (name in later)
     assert {"finetune_rotation.json": 0.5, "finetune_relative.json": 0.25}.get(name, 1.0) == cfg.policy.rotation_power
     assert cfg.policy.relative_attention == (name == "finetune_relative.json")
+    assert cfg.policy.canonical_yaw == (name == "finetune_canonical.json")
 
 
 def test_denoising_report_of_a_run(

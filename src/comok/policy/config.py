@@ -62,6 +62,14 @@ class PolicyConfig:
             4 - 5 deg on held-out clamps) where the point positions cannot, and in the pose's
             frame it says directly how far the pose is turned from it. Zero start, like
             ``pose_fourier`` (:data:`EXTENSIONS`).
+        canonical_yaw: The network sees each scene turned about the vertical so that the last
+            stage's o_env lies along x: its mean group shape's principal horizontal axis
+            (:func:`comok.policy.pointcloud.canonical_yaw`; a clamp's slot axis to 5 deg median on
+            held-out clamps, where the shipped network read none of it). Poses go in and the
+            denoising vector comes out in the world frame; the turn is inside the model, so the
+            network becomes exactly invariant to turning the scene (up to the half turn that an
+            axis leaves open). A warm start may switch it on (:data:`EXTENSIONS`): a network
+            trained with ``rotate_z`` augmentation has seen every turn of a scene already.
     """
 
     width: int = 128
@@ -84,6 +92,7 @@ class PolicyConfig:
     rotation_power: float = 1.0
     relative_attention: bool = False
     region_shape: bool = False
+    canonical_yaw: bool = False
 
     def __post_init__(self) -> None:
         positive = (
@@ -143,8 +152,15 @@ class PolicyConfig:
         return cls(**data)
 
 
-EXTENSIONS: tuple[str, ...] = ("pose_fourier", "rotation_power", "relative_attention", "region_shape")
+EXTENSIONS: tuple[str, ...] = (
+    "pose_fourier",
+    "rotation_power",
+    "relative_attention",
+    "region_shape",
+    "canonical_yaw",
+)
 """What a warm start may change: options whose parameters start at zero, so that weights trained
 without them still load (the new parameters keep their zero initialisation) and compute the same
-function (``pose_fourier``, ``relative_attention``, ``region_shape``), and the noise schedule's
-``rotation_power``, which a fine-tune retrains the network for."""
+function (``pose_fourier``, ``relative_attention``, ``region_shape``); the noise schedule's
+``rotation_power``; and ``canonical_yaw``, the frame the network sees a scene in. A fine-tune
+retrains the network for the last two."""

@@ -42,6 +42,7 @@ from comok.policy.pointcloud import (
     SHAPE_ENTRIES,
     Grouping,
     PointTokenizer,
+    canonical_yaw,
     fourier_features,
     group_shapes,
     make_grouping,
@@ -107,6 +108,7 @@ class SceneMemory:
     point_centres: torch.Tensor | None = None  # (B, Tp, 3): the point tokens' centres (relative attention)
     point_shapes: torch.Tensor | None = None  # (B, Tp, 3, 3): their groups' covariance / trace
     slot_regions: torch.Tensor | None = None  # (B, L, 2, 3, 3): each slot's stage's regions' mean group shape
+    canonical: torch.Tensor | None = None  # (B, 3, 3): the turn R_c from the scene's frame to the world (canonical_yaw)
 
 
 def pose_valid(
@@ -234,7 +236,11 @@ class ComokPolicy(nn.Module):
         cfg = self.cfg
         B = x.points.shape[0]
         grouping = x.grouping or make_grouping(cfg, x.points, x.point_mask, x.regions)
-        point_tok, point_mask = self.tokenizer(x.points, grouping)
+        points, turn = x.points, None
+        if cfg.canonical_yaw:  # the network sees p_c = R_c^T p; groups are unchanged (distances are)
+            turn = self.scene_turn(x, grouping)
+            points = points @ turn
+        point_tok, point_mask = self.tokenizer(points, grouping)
         kind = torch.tensor([0, 1], device=x.points.device)
         text_tok = torch.cat((self.text_proj(x.task_text)[:, None], self.text_proj(x.stage_text)), dim=1)
         text_tok = text_tok + self.text_kind(torch.cat((kind[:1], kind[1:].expand(cfg.s_max))))
@@ -262,17 +268,23 @@ class ComokPolicy(nn.Module):
         if cfg.stage_attention_mask:
             cross = cross & self.stage_allowed(point_tok.shape[1], text_tok.shape[1]).to(cross.device)
         kv = [layer.keys_values(tokens) for layer in self.decoder if isinstance(layer, DecoderLayer)]
-        shapes = group_shapes(x.points, grouping) if cfg.relative_attention or cfg.region_shape else None
+        shapes = group_shapes(points, grouping) if cfg.relative_attention or cfg.region_shape else None
         regions = None
         if cfg.region_shape:
             assert shapes is not None
             regions = region_shapes(cfg, shapes, grouping.token_mask)[:, self.slot_stage]
         if not cfg.relative_attention:
-            return SceneMemory(tokens, kv, cross, context, valid, slot_regions=regions)
-        centres = torch.gather(x.points, 1, grouping.centre[..., None].expand(-1, -1, 3))
-        return SceneMemory(tokens, kv, cross, context, valid, centres, shapes, regions)
-        centres = torch.gather(x.points, 1, grouping.centre[..., None].expand(-1, -1, 3))
-        return SceneMemory(tokens, kv, cross, context, valid, centres, shapes, regions if cfg.region_shape else None)
+            return SceneMemory(tokens, kv, cross, context, valid, slot_regions=regions, canonical=turn)
+        centres = torch.gather(points, 1, grouping.centre[..., None].expand(-1, -1, 3))
+        return SceneMemory(tokens, kv, cross, context, valid, centres, shapes, regions, turn)
+
+    def scene_turn(self, x: PolicyInputs, grouping: Grouping) -> torch.Tensor:
+        """``(B, 3, 3)``: the turn ``R_c`` about z from the frame the network sees a scene in to the
+        world's: :func:`canonical_yaw` of the mean group shape of the last stage's o_env (the
+        identity where that region is empty or isotropic in xy)."""
+        env = region_shapes(self.cfg, group_shapes(x.points, grouping), grouping.token_mask)[:, :, 1]  # (B, S, 3, 3)
+        last = (x.stage_mask.sum(1) - 1).clamp(min=0)
+        return canonical_yaw(env[torch.arange(env.shape[0], device=env.device), last])
 
     def stage_allowed(self, num_point_tokens: int, num_text_tokens: int) -> torch.Tensor:
         """``(L, T)``: slot of stage ``s`` may see whole-cloud tokens, text tokens and stage ``s``'s regions."""
@@ -320,6 +332,19 @@ class ComokPolicy(nn.Module):
 
     def denoise(self, memory: SceneMemory, T: torch.Tensor, s: torch.Tensor) -> torch.Tensor:
         """``T (B, N, L, 4, 4)``, ``s (B, N)`` -> ``v (B, N, L, 6)``."""
+        turn = memory.canonical
+        if turn is None:
+            return self.denoise_seen(memory, T, s)
+        # poses into the scene's frame, R_c^T T; the rotation part of v is in each pose's own frame
+        # and stays, the translation part is a world-frame vector and turns back with R_c
+        Rc = turn[:, None, None]  # (B, 1, 1, 3, 3)
+        T_c = T.clone()
+        T_c[..., :3, :] = Rc.transpose(-1, -2) @ T[..., :3, :]
+        v = self.denoise_seen(memory, T_c, s)
+        return torch.cat(((Rc @ v[..., :3, None])[..., 0], v[..., 3:]), dim=-1)
+
+    def denoise_seen(self, memory: SceneMemory, T: torch.Tensor, s: torch.Tensor) -> torch.Tensor:
+        """:meth:`denoise` with poses and vector in the frame the network sees the scene in."""
         N = T.shape[1]
         level = torch.log(s) / math.log(self.cfg.s_min)  # 1 at s_min, 0 at s = 1
         h = (

@@ -200,3 +200,18 @@ def region_shapes(cfg: PolicyConfig, shapes: torch.Tensor, token_mask: torch.Ten
     iso = torch.eye(3, dtype=shapes.dtype, device=shapes.device) / 3
     mean = (per * m).sum(2) / m.sum(2).clamp(min=1)
     return torch.where(m.sum(2) > 0, mean, iso).view(B, cfg.s_max, 2, 3, 3)
+
+
+def canonical_yaw(shape: torch.Tensor) -> torch.Tensor:
+    """``(..., 3, 3) -> (..., 3, 3)``: the turn about z whose x axis is the principal horizontal
+    axis of a shape tensor (the larger eigenvector of its xy block); the identity where that block
+    is isotropic.
+
+    The axis angle is half the angle of the xy block's deviatoric part ``(xx - yy, 2 xy)``, taken
+    in (-90, 90] deg: an axis names no direction, so a scene turned by half a turn gets the same
+    frame turned by half a turn."""
+    a = 0.5 * torch.atan2(2 * shape[..., 0, 1], shape[..., 0, 0] - shape[..., 1, 1])  # atan2(0, 0) = 0
+    c, s = a.cos(), a.sin()
+    zero, one = torch.zeros_like(a), torch.ones_like(a)
+    rows = (torch.stack((c, -s, zero), -1), torch.stack((s, c, zero), -1), torch.stack((zero, zero, one), -1))
+    return torch.stack(rows, dim=-2)
