@@ -14,8 +14,8 @@ slot's two ends:
   15 deg (random: 1/6).
 
 Per scene, also ``canonical_axis_deg``: the yaw [deg] of the frame the network sees the scene in
-with ``PolicyConfig.canonical_yaw`` (``ComokPolicy.scene_turn``: the clamp's mean group shape's
-principal horizontal axis, whatever the model's own setting) to the nearer slot direction, and
+with ``PolicyConfig.canonical_yaw`` (``comok.policy.model.scene_turn``: the principal horizontal axis of
+the clamp's mean patch shape, whatever the model's own setting) to the nearer slot direction, and
 ``canonical_within_10``, the share within 10 deg.
 
 A candidate set with ``ring_mm`` near ``end_mm``, small ``facing_deg`` and a random ``yaw_deg``
@@ -74,8 +74,8 @@ def measure(model: str, data: list[str], scenes: int, candidates: int) -> dict[s
     from comok.data.loader import collate
     from comok.policy.checkpoint import load_policy
     from comok.policy.evaluate import eval_dataset, task_indices
+    from comok.policy.model import scene_turn
     from comok.policy.objective import inputs_from_batch
-    from comok.policy.pointcloud import make_grouping
     from comok.policy.predict import predict_batch
     from comok.policy.sampler import SamplerConfig
 
@@ -91,9 +91,7 @@ def measure(model: str, data: list[str], scenes: int, candidates: int) -> dict[s
         figures = placement(np.stack([c.stages[-1].T_action_seq[-1] for c in chains]), truth)
         x = inputs_from_batch(batch, policy.texts)
         turn = np.eye(4)[None]
-        with torch.no_grad():
-            grouping = make_grouping(policy.model.cfg, x.points, x.point_mask, x.regions)
-            turn[0, :3, :3] = policy.model.scene_turn(x, grouping)[0].numpy()
+        turn[0, :3, :3] = scene_turn(x)[0].numpy()
         figures["canonical_axis_deg"] = yaw_to_axis(turn, truth)
         for key, values in figures.items():
             found.setdefault(key, []).extend(values.tolist())

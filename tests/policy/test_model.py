@@ -10,8 +10,15 @@ import torch
 from comok.errors import InvalidInputError
 from comok.geometry import se3
 from comok.policy.config import PolicyConfig
-from comok.policy.model import ComokPolicy, PolicyInputs, denoising_vector, pack_poses, pose_valid, unpack_poses
-from comok.policy.pointcloud import make_grouping
+from comok.policy.model import (
+    ComokPolicy,
+    PolicyInputs,
+    denoising_vector,
+    pack_poses,
+    pose_valid,
+    scene_turn,
+    unpack_poses,
+)
 from tests.policy.synthetic import PADDED_SLOTS, REAL_SLOTS, TINY, random_inputs, randomise_output_layer
 
 B, N = 2, 3
@@ -440,9 +447,7 @@ def test_canonical_yaw_makes_the_model_invariant_to_turning_the_scene(reference:
     m, x, T, s, v = reference
     canon = ComokPolicy(replace(TINY, canonical_yaw=True)).eval()
     load_extended(canon, m)
-    with torch.no_grad():
-        grouping = make_grouping(TINY, x.points, x.point_mask, x.regions)
-        turn = canon.scene_turn(x, grouping)
+    turn = scene_turn(x)
     seen = torch.atan2(turn[:, 1, 0], turn[:, 0, 0])  # in (-pi/2, pi/2]
     angle = torch.where(seen < 0.5, torch.tensor(0.6), torch.tensor(-0.6))
     x2, T2, Rz = turned_about_z(x, T, angle)

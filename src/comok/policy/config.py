@@ -63,8 +63,8 @@ class PolicyConfig:
             frame it says directly how far the pose is turned from it. Zero start, like
             ``pose_fourier`` (:data:`EXTENSIONS`).
         canonical_yaw: The network sees each scene turned about the vertical so that the last
-            stage's o_env lies along x: its mean group shape's principal horizontal axis
-            (:func:`comok.policy.pointcloud.canonical_yaw`; a clamp's slot axis to 5 deg median on
+            stage's o_env lies along x: the principal horizontal axis of its mean patch shape
+            (:func:`comok.policy.model.scene_turn`; a clamp's slot axis to 2.4 deg median on
             held-out clamps, where the shipped network read none of it). Poses go in and the
             denoising vector comes out in the world frame; the turn is inside the model, so the
             network becomes exactly invariant to turning the scene (up to the half turn that an

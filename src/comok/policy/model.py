@@ -46,6 +46,7 @@ from comok.policy.pointcloud import (
     fourier_features,
     group_shapes,
     make_grouping,
+    region_axis_shape,
     region_shapes,
     shape_entries,
 )
@@ -135,6 +136,15 @@ def in_pose_frame(R: torch.Tensor, C: torch.Tensor) -> torch.Tensor:
     """``R^T C R``: world-frame tensors ``C (..., 3, 3)`` seen from poses with rotations ``R``
     (broadcast against each other)."""
     return R.transpose(-1, -2) @ C @ R
+
+
+def scene_turn(x: PolicyInputs) -> torch.Tensor:
+    """``(B, 3, 3)``: the turn ``R_c`` about z from the frame the network sees a scene in to the
+    world's (``PolicyConfig.canonical_yaw``): :func:`canonical_yaw` of the last stage's o_env's
+    :func:`region_axis_shape` (the identity where that region is empty or isotropic in xy)."""
+    last = (x.stage_mask.sum(1) - 1).clamp(min=0)
+    rows = torch.arange(x.points.shape[0], device=x.points.device)
+    return canonical_yaw(region_axis_shape(x.points, x.env[rows, last] & x.point_mask))
 
 
 def pose_features(T: torch.Tensor) -> torch.Tensor:
@@ -238,7 +248,7 @@ class ComokPolicy(nn.Module):
         grouping = x.grouping or make_grouping(cfg, x.points, x.point_mask, x.regions)
         points, turn = x.points, None
         if cfg.canonical_yaw:  # the network sees p_c = R_c^T p; groups are unchanged (distances are)
-            turn = self.scene_turn(x, grouping)
+            turn = scene_turn(x)
             points = points @ turn
         point_tok, point_mask = self.tokenizer(points, grouping)
         kind = torch.tensor([0, 1], device=x.points.device)
@@ -277,14 +287,6 @@ class ComokPolicy(nn.Module):
             return SceneMemory(tokens, kv, cross, context, valid, slot_regions=regions, canonical=turn)
         centres = torch.gather(points, 1, grouping.centre[..., None].expand(-1, -1, 3))
         return SceneMemory(tokens, kv, cross, context, valid, centres, shapes, regions, turn)
-
-    def scene_turn(self, x: PolicyInputs, grouping: Grouping) -> torch.Tensor:
-        """``(B, 3, 3)``: the turn ``R_c`` about z from the frame the network sees a scene in to the
-        world's: :func:`canonical_yaw` of the mean group shape of the last stage's o_env (the
-        identity where that region is empty or isotropic in xy)."""
-        env = region_shapes(self.cfg, group_shapes(x.points, grouping), grouping.token_mask)[:, :, 1]  # (B, S, 3, 3)
-        last = (x.stage_mask.sum(1) - 1).clamp(min=0)
-        return canonical_yaw(env[torch.arange(env.shape[0], device=env.device), last])
 
     def stage_allowed(self, num_point_tokens: int, num_text_tokens: int) -> torch.Tensor:
         """``(L, T)``: slot of stage ``s`` may see whole-cloud tokens, text tokens and stage ``s``'s regions."""

@@ -74,6 +74,20 @@ class Grouping:
     token_mask: torch.Tensor
 
 
+def patches(
+    points: torch.Tensor, valid: torch.Tensor, m: int, k: int
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """``m`` farthest-point centres among the ``valid (B, P)`` points of ``points (B, P, 3)`` and
+    each one's ``k`` nearest valid points: centre indices ``(B, m)``, neighbour indices ``(B, m,
+    k)`` and which neighbours exist ``(B, m, k)`` (fewer than ``k`` valid points: the rest are
+    masked)."""
+    idx = farthest_point_sampling(points, valid, m)
+    centres = torch.gather(points, 1, idx[..., None].expand(-1, -1, 3))
+    d = torch.cdist(centres, points).masked_fill(~valid[:, None, :], math.inf)
+    dist, nb = d.topk(min(k, points.shape[1]), dim=-1, largest=False)
+    return idx, nb, torch.isfinite(dist)
+
+
 @torch.no_grad()
 def make_grouping(cfg: PolicyConfig, points: torch.Tensor, point_mask: torch.Tensor, regions: torch.Tensor) -> Grouping:
     """Token groups of ``points (B, P, 3)``: ``groups_all`` over the valid points, then
@@ -82,15 +96,7 @@ def make_grouping(cfg: PolicyConfig, points: torch.Tensor, point_mask: torch.Ten
     R = regions.shape[1]
     region_valid = regions & point_mask[:, None, :]
     k = min(cfg.group_size, P)
-
-    def groups(pts: torch.Tensor, valid: torch.Tensor, m: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        idx = farthest_point_sampling(pts, valid, m)
-        centres = torch.gather(pts, 1, idx[..., None].expand(-1, -1, 3))
-        d = torch.cdist(centres, pts).masked_fill(~valid[:, None, :], math.inf)
-        dist, nb = d.topk(k, dim=-1, largest=False)
-        return idx, nb, torch.isfinite(dist)
-
-    c_all, n_all, m_all = groups(points, point_mask, cfg.groups_all)
+    c_all, n_all, m_all = patches(points, point_mask, cfg.groups_all, k)
     # regions: gather each region's points first (valid ones first, original order kept), so FPS
     # and kNN run over the largest region's size instead of the whole cloud; indices map back
     flat_valid = region_valid.reshape(B * R, P)
@@ -98,7 +104,7 @@ def make_grouping(cfg: PolicyConfig, points: torch.Tensor, point_mask: torch.Ten
     order = torch.argsort((~flat_valid).to(torch.int8), dim=-1, stable=True)[:, :size]  # (B R, size)
     sub_points = torch.gather(points.repeat_interleave(R, dim=0), 1, order[..., None].expand(-1, -1, 3))
     sub_valid = torch.gather(flat_valid, 1, order)
-    c_sub, n_sub, m_reg = groups(sub_points, sub_valid, cfg.groups_per_region)
+    c_sub, n_sub, m_reg = patches(sub_points, sub_valid, cfg.groups_per_region, k)
     c_reg = torch.gather(order, 1, c_sub)
     n_reg = torch.gather(order, 1, n_sub.flatten(1)).view_as(n_sub)
     g = cfg.groups_per_region
@@ -200,6 +206,26 @@ def region_shapes(cfg: PolicyConfig, shapes: torch.Tensor, token_mask: torch.Ten
     iso = torch.eye(3, dtype=shapes.dtype, device=shapes.device) / 3
     mean = (per * m).sum(2) / m.sum(2).clamp(min=1)
     return torch.where(m.sum(2) > 0, mean, iso).view(B, cfg.s_max, 2, 3, 3)
+
+
+AXIS_PATCHES, AXIS_NEIGHBOURS = 128, 16
+"""Patches of :func:`region_axis_shape`: more and smaller than the token groups (16 of 24
+points per region). On 60 training and 30 held-out cable scenes the principal axis of the
+clamp's mean patch shape lies 2.6 and 2.4 deg (median) from the slot's axis, 93% and 100% within
+10 deg, against 5.0 and 4.9 deg, 70% and 77%, from the clamp's 16 token groups (a short
+script)."""
+
+
+@torch.no_grad()
+def region_axis_shape(points: torch.Tensor, region: torch.Tensor) -> torch.Tensor:
+    """``(B, 3, 3)``: the mean shape (:func:`group_shapes`) of :data:`AXIS_PATCHES` patches of
+    :data:`AXIS_NEIGHBOURS` points spread over the ``region (B, P)`` points of ``points (B, P,
+    3)``; ``I / 3`` for an empty region."""
+    idx, nb, nb_mask = patches(points, region, AXIS_PATCHES, AXIS_NEIGHBOURS)
+    has = region.any(-1)
+    grouping = Grouping(idx, nb, nb_mask & has[:, None, None], has[:, None].expand_as(idx))
+    # FPS repeats points in a region smaller than AXIS_PATCHES: repeated patches weigh the same
+    return group_shapes(points, grouping).mean(1)
 
 
 def canonical_yaw(shape: torch.Tensor) -> torch.Tensor:
