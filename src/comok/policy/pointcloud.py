@@ -234,8 +234,8 @@ def canonical_yaw(shape: torch.Tensor) -> torch.Tensor:
     is isotropic.
 
     The axis angle is half the angle of the xy block's deviatoric part ``(xx - yy, 2 xy)``, taken
-    in (-90, 90] deg: an axis names no direction, so a scene turned by half a turn gets the same
-    frame turned by half a turn."""
+    in (-90, 90] deg: an axis names no direction, so a scene turned by a half turn gets the same
+    frame, and the network sees it turned by that half turn."""
     a = 0.5 * torch.atan2(2 * shape[..., 0, 1], shape[..., 0, 0] - shape[..., 1, 1])  # atan2(0, 0) = 0
     c, s = a.cos(), a.sin()
     zero, one = torch.zeros_like(a), torch.ones_like(a)
