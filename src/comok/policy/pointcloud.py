@@ -88,6 +88,18 @@ def patches(
     return idx, nb, torch.isfinite(dist)
 
 
+def valid_first(
+    points: torch.Tensor, valid: torch.Tensor, size_min: int
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Each row's ``valid (B, P)`` points of ``points (B, P, 3)`` first, in their original order,
+    cut to the largest row's count (at least ``size_min``), so that FPS and kNN run over a
+    region's size instead of the whole cloud: ``order (B, size)`` (indices into ``P``), the points
+    ``(B, size, 3)`` and which of them are valid ``(B, size)``."""
+    size = max(int(valid.sum(-1).max()) if valid.numel() else 0, size_min)
+    order = torch.argsort((~valid).to(torch.int8), dim=-1, stable=True)[:, :size]
+    return order, torch.gather(points, 1, order[..., None].expand(-1, -1, 3)), torch.gather(valid, 1, order)
+
+
 @torch.no_grad()
 def make_grouping(cfg: PolicyConfig, points: torch.Tensor, point_mask: torch.Tensor, regions: torch.Tensor) -> Grouping:
     """Token groups of ``points (B, P, 3)``: ``groups_all`` over the valid points, then
@@ -97,13 +109,8 @@ def make_grouping(cfg: PolicyConfig, points: torch.Tensor, point_mask: torch.Ten
     region_valid = regions & point_mask[:, None, :]
     k = min(cfg.group_size, P)
     c_all, n_all, m_all = patches(points, point_mask, cfg.groups_all, k)
-    # regions: gather each region's points first (valid ones first, original order kept), so FPS
-    # and kNN run over the largest region's size instead of the whole cloud; indices map back
-    flat_valid = region_valid.reshape(B * R, P)
-    size = max(int(flat_valid.sum(-1).max()) if flat_valid.numel() else 0, k)
-    order = torch.argsort((~flat_valid).to(torch.int8), dim=-1, stable=True)[:, :size]  # (B R, size)
-    sub_points = torch.gather(points.repeat_interleave(R, dim=0), 1, order[..., None].expand(-1, -1, 3))
-    sub_valid = torch.gather(flat_valid, 1, order)
+    # regions: FPS and kNN over each region's own points; indices map back through ``order``
+    order, sub_points, sub_valid = valid_first(points.repeat_interleave(R, dim=0), region_valid.reshape(B * R, P), k)
     c_sub, n_sub, m_reg = patches(sub_points, sub_valid, cfg.groups_per_region, k)
     c_reg = torch.gather(order, 1, c_sub)
     n_reg = torch.gather(order, 1, n_sub.flatten(1)).view_as(n_sub)
@@ -221,11 +228,12 @@ def region_axis_shape(points: torch.Tensor, region: torch.Tensor) -> torch.Tenso
     """``(B, 3, 3)``: the mean shape (:func:`group_shapes`) of :data:`AXIS_PATCHES` patches of
     :data:`AXIS_NEIGHBOURS` points spread over the ``region (B, P)`` points of ``points (B, P,
     3)``; ``I / 3`` for an empty region."""
-    idx, nb, nb_mask = patches(points, region, AXIS_PATCHES, AXIS_NEIGHBOURS)
+    _, sub_points, sub_valid = valid_first(points, region, 1)
+    idx, nb, nb_mask = patches(sub_points, sub_valid, AXIS_PATCHES, AXIS_NEIGHBOURS)
     has = region.any(-1)
     grouping = Grouping(idx, nb, nb_mask & has[:, None, None], has[:, None].expand_as(idx))
     # FPS repeats points in a region smaller than AXIS_PATCHES: repeated patches weigh the same
-    return group_shapes(points, grouping).mean(1)
+    return group_shapes(sub_points, grouping).mean(1)
 
 
 def canonical_yaw(shape: torch.Tensor) -> torch.Tensor:
