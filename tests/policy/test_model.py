@@ -9,6 +9,7 @@ import torch
 
 from comok.errors import InvalidInputError
 from comok.geometry import se3
+from comok.geometry.so3 import so3_exp
 from comok.policy.config import PolicyConfig
 from comok.policy.model import (
     ComokPolicy,
@@ -431,8 +432,7 @@ Turned = tuple[PolicyInputs, torch.Tensor, torch.Tensor]
 
 def turned_about_z(x: PolicyInputs, T: torch.Tensor, angle: torch.Tensor) -> Turned:
     """The scenes and their poses turned about the vertical by ``angle (B,)`` [rad]; and the turns ``(B, 3, 3)``."""
-    c, s_, z, o = angle.cos(), angle.sin(), torch.zeros_like(angle), torch.ones_like(angle)
-    Rz = torch.stack((torch.stack((c, -s_, z), -1), torch.stack((s_, c, z), -1), torch.stack((z, z, o), -1)), -2)
+    Rz = so3_exp(angle[:, None] * torch.tensor([0.0, 0.0, 1.0]))
     T2 = T.clone()
     T2[..., :3, :] = Rz[:, None, None] @ T[..., :3, :]
     return replace(x, points=x.points @ Rz.transpose(-1, -2)), T2, Rz

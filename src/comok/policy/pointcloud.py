@@ -19,6 +19,7 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
+from comok.geometry.so3 import so3_exp
 from comok.policy.config import PolicyConfig
 
 
@@ -229,9 +230,8 @@ def region_axis_shape(points: torch.Tensor, region: torch.Tensor) -> torch.Tenso
     :data:`AXIS_NEIGHBOURS` points spread over the ``region (B, P)`` points of ``points (B, P,
     3)``; ``I / 3`` for an empty region."""
     _, sub_points, sub_valid = valid_first(points, region, 1)
-    idx, nb, nb_mask = patches(sub_points, sub_valid, AXIS_PATCHES, AXIS_NEIGHBOURS)
-    has = region.any(-1)
-    grouping = Grouping(idx, nb, nb_mask & has[:, None, None], has[:, None].expand_as(idx))
+    idx, nb, nb_mask = patches(sub_points, sub_valid, AXIS_PATCHES, AXIS_NEIGHBOURS)  # empty region: no neighbours
+    grouping = Grouping(idx, nb, nb_mask, nb_mask.any(-1))
     # FPS repeats points in a region smaller than AXIS_PATCHES: repeated patches weigh the same
     return group_shapes(sub_points, grouping).mean(1)
 
@@ -245,7 +245,5 @@ def canonical_yaw(shape: torch.Tensor) -> torch.Tensor:
     in (-90, 90] deg: an axis names no direction, so a scene turned by a half turn gets the same
     frame, and the network sees it turned by that half turn."""
     a = 0.5 * torch.atan2(2 * shape[..., 0, 1], shape[..., 0, 0] - shape[..., 1, 1])  # atan2(0, 0) = 0
-    c, s = a.cos(), a.sin()
-    zero, one = torch.zeros_like(a), torch.ones_like(a)
-    rows = (torch.stack((c, -s, zero), -1), torch.stack((s, c, zero), -1), torch.stack((zero, zero, one), -1))
-    return torch.stack(rows, dim=-2)
+    z = torch.tensor([0.0, 0.0, 1.0], dtype=shape.dtype, device=shape.device)
+    return so3_exp(a[..., None] * z)
