@@ -6,6 +6,7 @@ import math
 
 import torch
 
+from comok.policy import pointcloud
 from comok.policy.pointcloud import PointTokenizer, farthest_point_sampling, fourier_features, make_grouping
 from tests.policy.synthetic import TINY, random_inputs
 
@@ -53,6 +54,25 @@ def test_fps_with_more_picks_than_valid_points_repeats_valid_ones() -> None:
     valid[0, [2, 5, 13]] = True
     idx = farthest_point_sampling(pts, valid, 8)
     assert set(idx[0].tolist()) == {2, 5, 13}
+
+
+def test_fps_numpy_loop_matches_the_torch_loop() -> None:
+    """The CPU path (NumPy) picks exactly the indices of the torch loop other devices run, with
+    masked points, exact ties (a grid) and rows of unequal valid counts."""
+    gen = torch.Generator().manual_seed(5)
+    grid = torch.stack(torch.meshgrid(*(torch.arange(6.0),) * 3, indexing="ij"), -1).reshape(1, -1, 3)
+    clouds = [
+        torch.rand(4, 300, 3, generator=gen),
+        grid.expand(2, -1, -1).contiguous(),
+        torch.randn(3, 50, 3, generator=gen).double(),
+    ]
+    for pts in clouds:
+        valid = torch.rand(pts.shape[:2], generator=gen) < 0.7
+        valid[-1] = False  # a row with no valid point
+        for m in (1, 16, 80):
+            fast = farthest_point_sampling(pts, valid, m)
+            torch_loop = pointcloud._fps_torch(*pointcloud._fps_start(pts, valid), m)
+            assert fast.dtype == torch.long and torch.equal(fast, torch_loop), (pts.shape, m)
 
 
 def test_grouping_shapes_regions_and_empty_tokens() -> None:

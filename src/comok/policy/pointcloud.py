@@ -16,6 +16,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 from torch import nn
 
@@ -39,8 +40,20 @@ def farthest_point_sampling(points: torch.Tensor, valid: torch.Tensor, m: int) -
     Deterministic: starts at the valid point farthest from the valid points' mean. Rows with fewer
     than ``m`` valid points repeat points; rows with none return index 0 (callers mask them).
     """
-    B = points.shape[0]
-    x, y, z = (points[..., a].contiguous() for a in range(3))  # (B, P) each: cheaper than (B, P, 3) ops
+    x, y, z, dist, current = _fps_start(points, valid)
+    if points.device.type == "cpu":
+        # the same loop in NumPy, which has a fraction of torch's per-operation overhead on these
+        # small rows (a 600-point region, 128 centres: about 8x faster); both take the first maximum
+        return torch.from_numpy(_fps_numpy(x.numpy(), y.numpy(), z.numpy(), dist.numpy(), current[:, 0].numpy(), m))
+    return _fps_torch(x, y, z, dist, current, m)
+
+
+def _fps_start(
+    points: torch.Tensor, valid: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The coordinate rows ``x, y, z (B, P)`` of ``points``, the running distances ``(B, P)`` and
+    the first centres ``(B, 1)`` of :func:`farthest_point_sampling`."""
+    x, y, z = (points[..., a].detach().contiguous() for a in range(3))  # (B, P) each: cheaper than (B, P, 3) ops
     w = valid.to(points.dtype)
     n = w.sum(1).clamp(min=1.0)
     mx, my, mz = ((c * w).sum(1, keepdim=True) / n[:, None] for c in (x, y, z))
@@ -48,7 +61,15 @@ def farthest_point_sampling(points: torch.Tensor, valid: torch.Tensor, m: int) -
     d_mean = (x - mx) ** 2 + (y - my) ** 2 + (z - mz) ** 2
     current = torch.where(valid, d_mean, torch.full_like(d_mean, -1.0)).argmax(1, keepdim=True)
     dist = torch.where(valid, torch.full_like(d_mean, math.inf), torch.full_like(d_mean, -1.0))
-    out = torch.empty(B, m, dtype=torch.long, device=points.device)
+    return x, y, z, dist, current
+
+
+def _fps_torch(
+    x: torch.Tensor, y: torch.Tensor, z: torch.Tensor, dist: torch.Tensor, current: torch.Tensor, m: int
+) -> torch.Tensor:
+    """The loop of :func:`farthest_point_sampling` in torch (any device): coordinate rows ``(B,
+    P)``, running distances ``dist (B, P)`` (updated in place), first centres ``current (B, 1)``."""
+    out = torch.empty(x.shape[0], m, dtype=torch.long, device=x.device)
     for i in range(m):
         out[:, i] = current[:, 0]
         d = (x - x.gather(1, current)) ** 2
@@ -56,6 +77,23 @@ def farthest_point_sampling(points: torch.Tensor, valid: torch.Tensor, m: int) -
         d += (z - z.gather(1, current)) ** 2
         torch.minimum(dist, d, out=dist)
         current = dist.argmax(1, keepdim=True)
+    return out
+
+
+def _fps_numpy(
+    x: np.ndarray, y: np.ndarray, z: np.ndarray, dist: np.ndarray, current: np.ndarray, m: int
+) -> np.ndarray:
+    """The loop of :func:`farthest_point_sampling` on ``(B, P)`` coordinate rows, the running
+    distances ``dist (B, P)`` (updated in place) and the first centres ``current (B,)``: ``(B, m)``."""
+    out = np.empty((x.shape[0], m), dtype=np.int64)
+    rows = np.arange(x.shape[0])
+    for i in range(m):
+        out[:, i] = current
+        d = (x - x[rows, current][:, None]) ** 2
+        d += (y - y[rows, current][:, None]) ** 2
+        d += (z - z[rows, current][:, None]) ** 2
+        np.minimum(dist, d, out=dist)
+        current = dist.argmax(1)
     return out
 
 
