@@ -13,7 +13,7 @@ import pytest
 from comok.action import ActionChain, Stage
 from comok.cli.main import main
 from comok.errors import InvalidInputError
-from comok.execution.arm_executor import ArmExecutor
+from comok.execution.arm_executor import SETTLE_TOL, ArmExecutor
 from comok.execution.episode import OUTCOMES, TIMING_KEYS, EpisodeConfig, run_episode, without_robot
 from comok.planning.arm import ArmScene
 from comok.planning.chain_motion import select_plan
@@ -92,6 +92,19 @@ def test_a_held_stage_ends_in_a_release_that_first_holds_still() -> None:
             expected = settle + (RELEASE_HOLD if segment.kind == "release" else 0.0)
             assert waited == pytest.approx(expected, abs=2 * scene.world.model.opt.timestep)
     assert task_module("mug_on_rack").check_success(scene, executor).success
+
+
+def test_a_long_free_move_ends_on_its_target_before_the_next_segment() -> None:
+    """A base swing streamed at 2 rad/s, twice what the shoulder's torque limit allows against its
+    damping, ends far behind the streamed targets; the executor waits for the arm to catch up."""
+    scene, arm, ik = arm_scene("mug_on_rack", 0)
+    q0 = arm.current_joints()
+    q1 = q0.copy()
+    q1[0] += 2.5  # [rad]
+    executor = ArmExecutor(arm, ik)
+    executor.follow(np.stack([q0, q1]), velocity=2.0)
+    q = scene.world.data.qpos[executor.robot.qpos_indices(scene.world.model)]
+    assert np.max(np.abs(q - q1)) < SETTLE_TOL
 
 
 def test_a_grasp_that_closes_on_air_is_found_empty_after_the_lift() -> None:

@@ -34,7 +34,12 @@ from comok.worlds.robot import RobotSpec
 from comok.worlds.world import World
 
 Pose = NDArray[np.float64]
-SETTLE_MAX = 0.5  # [s]
+SETTLE_MAX = 2.0  # [s]
+"""How long the arm may take to come to rest on a path's last target before the next segment. A
+long free move can end with the shoulder well behind: its torque limit over its damping caps it
+near 1 rad/s, under the free moves' 1.2 rad/s (:class:`~comok.planning.motion.MotionConfig`); a
+held rope's free move once ended 0.2 rad short after 0.5 s, and the straight moves then started
+from there."""
 SETTLE_TOL = 2e-3  # [rad]
 
 
