@@ -103,11 +103,18 @@ def ranking_score(
 ) -> torch.Tensor:
     """``-mean`` squared denoising error of ``T (B, N, L', 4, 4)`` over real slots and ``levels``. ``(B, N)``."""
     B, N, L = T.shape[:3]
+    K = len(levels)
+    if K == 0:
+        return torch.zeros(B, N)
     w = memory.pose_valid[:, None, :, None].to(T.dtype)
-    total = torch.zeros(B, N)
-    for level in levels:
-        s = torch.full((B, N), level)
-        T_s, target = add_noise(T, s[..., None].expand(B, N, L), schedule, generator)
-        err = (model.denoise(memory, T_s, s) - target) ** 2
-        total += (err * w).sum((-1, -2)) / (6 * w.sum((-1, -2))).clamp(min=1.0)
-    return -total / max(len(levels), 1)
+    noisy, targets, s = [], [], []
+    for level in levels:  # the noise drawn level by level, in order
+        s_k = torch.full((B, N), level)
+        T_s, target = add_noise(T, s_k[..., None].expand(B, N, L), schedule, generator)
+        noisy.append(T_s)
+        targets.append(target)
+        s.append(s_k)
+    # one network call for all levels: the K noisy copies of the candidates side by side, (B, K N)
+    err = (model.denoise(memory, torch.cat(noisy, 1), torch.cat(s, 1)) - torch.cat(targets, 1)) ** 2
+    per = (err * w).sum((-1, -2)) / (6 * w.sum((-1, -2))).clamp(min=1.0)
+    return -per.view(B, K, N).mean(1)
