@@ -7,7 +7,8 @@ Run: ``.venv/bin/python benchmarks/bench_policy.py [--model DIR] [--threads 2] [
   draws each); the token grouping, done by the data workers, is timed separately per sample;
 - sampling latency [ms]: encode the scene once, then 32 candidates of a 2-stage chain (gripper
   stage with 2 frames, object stage with 3) through ``--steps`` reverse steps (default: the
-  sampler's default, 8, and 12) plus the ranking passes; median and 90th percentile over ``--repeats``;
+  sampler's default, 8, and 12) plus the ranking pass (all its levels in one call); median and
+  90th percentile over ``--repeats``;
 - peak memory: the process's peak resident set size [MiB] (``ru_maxrss``).
 
 Weights: ``--model`` (default: the shipped model when present, else a fresh network of the
@@ -128,7 +129,7 @@ def main() -> None:
             {
                 "candidates": args.candidates,
                 "steps": steps,
-                "network_calls": steps + len(sampler.rank_levels) + 1,
+                "network_calls": steps + (1 if sampler.rank_levels else 0) + 1,  # + the ranking call + encode
                 "median_ms": statistics.median(lat),
                 "p90_ms": lat[int(0.9 * (len(lat) - 1))],
             }

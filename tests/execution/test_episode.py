@@ -17,6 +17,7 @@ from comok.execution.arm_executor import SETTLE_TOL, ArmExecutor
 from comok.execution.episode import OUTCOMES, TIMING_KEYS, EpisodeConfig, run_episode, without_robot
 from comok.planning.arm import ArmScene
 from comok.planning.chain_motion import select_plan
+from comok.planning.env_check import EnvCheckConfig, env_overlaps, env_tier
 from comok.planning.grasp_check import chain_clearance
 from comok.planning.ik import IKSolver
 from comok.planning.place_check import release_blocked
@@ -133,12 +134,19 @@ def test_policy_episode_reports_an_outcome_and_timings() -> None:
     assert len(result.candidates) == 8
     assert result.timings["perception"] > 0 and result.timings["sampling"] > 0
     # The candidates were planned in the order of their grasps' clearance on the observed cloud,
-    # those with a blocked release last.
+    # within tiers: those with a blocked release last, before that those moving the mug through
+    # the rack (the env check's tiers).
     cloud = without_robot(result.cloud)
-    blocked = [release_blocked(c, cloud, [None, "rack"]) for c in result.candidates]
-    assert blocked == sorted(blocked)
-    for part in (False, True):
-        part_chains = [c for c, b in zip(result.candidates, blocked, strict=True) if b == part]
+    env = [None, "rack"]
+    cfg = EnvCheckConfig()
+    overlap = env_overlaps(result.candidates, cloud, env, cfg)
+    tiers = [
+        (int(release_blocked(c, cloud, env)), *env_tier(o, cfg))
+        for c, o in zip(result.candidates, overlap, strict=True)
+    ]
+    assert tiers == sorted(tiers)
+    for tier in set(tiers):
+        part_chains = [c for c, t in zip(result.candidates, tiers, strict=True) if t == tier]
         clearance = [chain_clearance(c, cloud.points) for c in part_chains]
         assert clearance == sorted(clearance, reverse=True)
     record = result.to_dict()

@@ -6,7 +6,7 @@ slots only (padded slots are dropped, which changes nothing because nothing atte
 halves the work for two-stage chains).
 
 Ranking score (higher is better): the negative denoising error of the candidate, re-noised at the
-small levels ``rank_levels`` with fixed noise and denoised in one network call each. The denoising
+small levels ``rank_levels`` with fixed noise, all levels denoised in one network call. The denoising
 error at small noise is the score-matching term of the chain's log-likelihood, so candidates in
 the middle of a mode score higher than those between modes or at its fringe.
 """
