@@ -85,3 +85,26 @@ def test_sparse_task_top1_in_both_orders(tmp_path: Path) -> None:
     assert len(task["raw"]["t_mm"]) == 8 and task["t_mm"]["median"] >= 0.0
     assert task["top1_success"] in (0.0, 1.0) and task["top1_success_checked"] in (0.0, 1.0)
     assert "top-1, checked order" in (tmp_path / "eval" / "actions.md").read_text()
+
+
+def test_placement_valid_ratio_by_the_three_criteria(tmp_path: Path) -> None:
+    """Every candidate of a placement scene is judged by the three criteria (no physics): true
+    chains pass, perturbed ones fail, and the report shows the ratio in its own column."""
+    from types import SimpleNamespace
+
+    from comok.policy.evaluate import placement_criteria_met, write_report
+    from comok.worlds.tasks import stable_placement
+
+    scene = stable_placement.sample(7)
+    truth = stable_placement.ground_truth(scene, max_chains=4)
+    rng = np.random.default_rng(0)
+    record = SimpleNamespace(task=scene.task, seed=scene.seed, split=scene.split)
+    ok = placement_criteria_met(record, truth + [stable_placement.perturb(c, rng) for c in truth])  # type: ignore[arg-type]
+    assert ok == [True] * len(truth) + [False] * len(truth)
+    entry = {"scenes": 1, "candidates": 8, "valid_ratio_criteria": 0.5, "judged": 8, "valid_ratio": 1 / 3}
+    report = {"checkpoint": "m", "step": 1, "split": "heldout", "seed": 0, "config": {}, "commit": "abc",
+              "tasks": {"stable_placement": entry}}  # fmt: skip
+    write_report(tmp_path, report, {})
+    header, _, row = (tmp_path / "actions.md").read_text().splitlines()[4:7]
+    cells = dict(zip(header.split("|"), row.split("|"), strict=True))
+    assert cells[" valid, three criteria "].strip() == "50%" and cells[" valid ratio "].strip() == "33%"

@@ -9,7 +9,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from comok.action import ActionChain
+from comok.action import ActionChain, Stage
 from comok.action.examples import translation
 from comok.errors import ComokError
 from comok.worlds.tasks import run_expert, stable_placement
@@ -56,6 +56,35 @@ def test_ground_truth_frames_lie_on_the_geometry(scene_and_truth: Truth) -> None
         check.set_pose(obj, place.object_motion()[1] @ info["T_w_obj"])
         assert abs(check.lowest_point(obj)) < 2e-3
         assert not check.contacts(obj, info["obstacles"])
+
+
+def test_three_criteria_judge_placements_without_physics(scene_and_truth: Truth) -> None:
+    scene, chains = scene_and_truth
+    rng = np.random.default_rng(scene.seed)
+    scratch = scene.world.scratch()
+    T_before = scene.world.pose(scene.info["object"])
+    for chain in chains[:20]:
+        result = stable_placement.placement_criteria(scene, chain, scratch)
+        assert result.success, result.reason
+        assert result.figures["height_m"] < 1e-9 and result.figures["tilt_deg"] < 1e-3
+        assert not stable_placement.placement_criteria(scene, stable_placement.perturb(chain, rng)).success
+    np.testing.assert_array_equal(scene.world.pose(scene.info["object"]), T_before)  # the scene is not disturbed
+    grasp, place = chains[0].stages
+    lifted = Stage.held(place.task, place.manipulated, place.T_affordance, translation(0, 0, 0.02) @ place.T_action_seq)
+    result = stable_placement.placement_criteria(scene, ActionChain((grasp, lifted)))
+    assert not result.success and "does not stand" in result.reason
+    stay = Stage.held(place.task, place.manipulated, place.T_affordance, place.T_affordance[None])
+    result = stable_placement.placement_criteria(scene, ActionChain((grasp, stay)))
+    assert not result.success and "not placed" in result.reason
+    # onto an obstacle's spot, the object's lowest primitive on the obstacle's centre (a tripod's leg,
+    # not the gap between its legs): the placement point on the table, the object inside the obstacle
+    ox, oy, _ = scene.info["obstacle_discs"][0]
+    T_w_placed = place.object_motion()[-1] @ scene.info["T_w_obj"]
+    centres = np.array([(T_w_placed @ g.T_obj_geom)[:3, 3] for g in scene.world.objects[place.manipulated].geoms])
+    T_place = translation(*(np.array([ox, oy]) - centres[np.argmin(centres[:, 2]), :2]), 0.0) @ place.T_action_seq[-1]
+    onto = Stage.held(place.task, place.manipulated, place.T_affordance, T_place[None])
+    result = stable_placement.placement_criteria(scene, ActionChain((grasp, onto)))
+    assert not result.success and "penetrates an obstacle" in result.reason
 
 
 def test_leaving_the_object_where_it_stands_is_no_placement() -> None:

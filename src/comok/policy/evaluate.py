@@ -18,6 +18,11 @@ Per task, for each evaluated scene the policy samples ``num_candidates`` chains:
   (:func:`comok.planning.ordering.order_candidates` on the observed cloud, the robot's own points
   left out: by the clearance of their grasps, held objects moved through their ``o_env`` behind,
   then releases into another object last).
+- stable placement also gets the paper's own measure over *every* candidate, without physics: the
+  three criteria (placement point within 1 cm of the table, upright within 15 degrees, no obstacle
+  penetrated) on the object moved by the candidate's object motion
+  (:func:`comok.worlds.tasks.stable_placement.placement_criteria`). It does not judge the grasp
+  stage, which the executed ratio does.
 - mug on rack / cable insertion / pour also get the executed success of the top-ranked candidate
   when ``execute_sparse`` is set, and with ``grasp_check`` that of the first in checked order.
 
@@ -54,6 +59,7 @@ from comok.sensors import PointCloud
 
 SPARSE = ("mug_on_rack", "cable_insertion")
 DENSE = ("grasp", "stable_placement")
+PLACEMENT = "stable_placement"
 ROT_WEIGHT = 0.1  # [m / rad] in the closest-chain distance
 ERROR_KEYS = ("t_mm", "r_deg", "realised_t_mm", "realised_r_deg", "keypoint_t_mm", "keypoint_r_deg")
 
@@ -135,6 +141,17 @@ def observed_cloud(record: SampleRecord) -> PointCloud:
     return PointCloud(record.points, record.instance, record.names).without_robot()
 
 
+def placement_criteria_met(record: SampleRecord, chains: Sequence[ActionChain]) -> list[bool]:
+    """Per candidate: whether its placement meets the paper's three criteria in the record's scene
+    (:func:`comok.worlds.tasks.stable_placement.placement_criteria`, no physics)."""
+    from comok.worlds.tasks import sample_scene
+    from comok.worlds.tasks.stable_placement import placement_criteria
+
+    scene = sample_scene(record.task, record.seed, record.split)
+    scratch = scene.world.scratch()
+    return [bool(placement_criteria(scene, c, scratch)) for c in chains]
+
+
 def execute(record: SampleRecord, chain: ActionChain) -> bool:
     """Run ``chain`` in the record's scene (rebuilt from task, seed and split) and check success."""
     from comok.worlds.tasks import run_expert, sample_scene
@@ -206,6 +223,7 @@ def evaluate_task(
     errors: dict[str, list[float]] = {}
     valid, checked, top_ok, executed = 0, 0, 0, 0
     valid_gc, top_gc = 0, 0
+    criteria, judged = 0, 0
     for k, i in enumerate(tqdm(indices, desc=f"eval {task}", disable=not progress)):
         record = dataset.record(i)
         batch = collate([dataset[i]])
@@ -217,6 +235,9 @@ def evaluate_task(
             for key, v in closest_errors(chains, record.chains).items():
                 errors.setdefault(key, []).extend(v.tolist())
         outcome: dict[int, bool] = {}  # id(chain) -> valid, so a chain in both orders runs once
+        if task == PLACEMENT:
+            ok = placement_criteria_met(record, chains)
+            criteria, judged = criteria + sum(ok), judged + len(ok)
         if task in DENSE:
             ok = [executed_once(outcome, record, c) for c in chains[: cfg.check]]  # the top in rank order
             valid, checked, top_ok = valid + sum(ok), checked + len(ok), top_ok + int(ok[0])
@@ -239,6 +260,9 @@ def evaluate_task(
         result["checked"] = checked
         if cfg.grasp_check:
             result["valid_ratio_checked"] = valid_gc / max(checked, 1)
+    if judged:
+        result["valid_ratio_criteria"] = criteria / judged
+        result["judged"] = judged
     if executed:
         result["top1_success"] = top_ok / executed
         if cfg.grasp_check:
@@ -267,8 +291,8 @@ def write_report(out: Path, report: dict[str, Any], plots: dict[str, Any]) -> No
         "",
         "| task | scenes | t err median [mm] | t mean | t p90 | rot err median [deg] | rot mean | rot p90 "
         "| realised t median [mm] | realised rot median [deg] | keypoint t median [mm] | keypoint rot median [deg] "
-        "| valid ratio | valid, checked order | top-1 success | top-1, checked order |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "| valid, three criteria | valid ratio | valid, checked order | top-1 success | top-1, checked order |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
 
     def fmt(x: Any, spec: str = ".1f") -> str:
@@ -282,19 +306,21 @@ def write_report(out: Path, report: dict[str, Any], plots: dict[str, Any]) -> No
         rt, rr = r.get("realised_t_mm", {}), r.get("realised_r_deg", {})
         kt, kr = r.get("keypoint_t_mm", {}), r.get("keypoint_r_deg", {})
         vr, top, vg = r.get("valid_ratio"), r.get("top1_success"), r.get("valid_ratio_checked")
-        top_gc = r.get("top1_success_checked")
+        top_gc, vc = r.get("top1_success_checked"), r.get("valid_ratio_criteria")
         lines.append(
             f"| {task} | {r['scenes']} | {fmt(t.get('median'))} | {fmt(t.get('mean'))} | {fmt(t.get('p90'))} "
             f"| {fmt(rot.get('median'))} | {fmt(rot.get('mean'))} | {fmt(rot.get('p90'))} "
             f"| {fmt(rt.get('median'))} | {fmt(rr.get('median'))} | {fmt(kt.get('median'))} | {fmt(kr.get('median'))} "
-            f"| {pct(vr)} | {pct(vg)} "
+            f"| {pct(vc)} | {pct(vr)} | {pct(vg)} "
             f"| {pct(top)} | {pct(top_gc)} |"
         )
     lines += [
         "",
         "Errors are to the closest ground-truth chain at the last frame of the last stage; realised = the",
         "candidate's object motion applied to the true keypoint; keypoint = the last stage's predicted",
-        "T_affordance against the true ones. Valid ratio: executed candidates passing the task's physics",
+        "T_affordance against the true ones. Three criteria (placement, every candidate, no physics): the",
+        "object moved by the candidate's object motion stands on a stable frame within 1 cm of the table",
+        "and 15 deg of upright, penetrating no obstacle. Valid ratio: executed candidates passing the task's physics",
         "check, the first in the policy's rank order; checked order: the first in the order `comok predict`",
         "writes them (grasp clearance on the cloud, held objects moved through their o_env behind, releases",
         "into another object last); top-1: the executed first candidate, in either order. ![errors](errors.png)",
