@@ -67,7 +67,7 @@ def _rigid(T: torch.Tensor) -> np.ndarray[Any, np.dtype[np.float64]]:
     return A
 
 
-@torch.no_grad()
+@torch.inference_mode()
 def predict_batch(
     policy: LoadedPolicy,
     batch: Mapping[str, Any],

@@ -64,7 +64,7 @@ def select_slots(memory: SceneMemory, slots: torch.Tensor) -> SceneMemory:
     )
 
 
-@torch.no_grad()
+@torch.inference_mode()
 def sample_candidates(
     model: ComokPolicy,
     inputs: PolicyInputs,
