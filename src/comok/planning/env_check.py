@@ -24,8 +24,8 @@ Why it is needed: a hang frame a few millimetres off the stick's axis sends the 
 the stick, an insert frame turned off the slot's axis sends the rope end into a jaw; the policy's
 own ranking sees neither. On 20 held-out scenes each (``comok eval actions``,
 ``src/comok/policy/default/actions.md``) the first candidate in the checked order hung the mug in
-95% of them and inserted the rope in 95%, the policy's first in 60% and 95% (with the fifth
-fine-tune: 95% and 80%, 55% and 70%; with the fourth, which put the rope's insert frames at a
+80% of them and inserted the rope in 90%, the policy's first in 50% and 80% (with the eighth
+fine-tune: 95% and 95%, 60% and 95%; with the fifth: 95% and 80%, 55% and 70%; with the fourth, which put the rope's insert frames at a
 random yaw: 95% and 50%, 50% and 25%).
 
 :func:`rank_by_env_check` moves the candidates with more than ``max_points`` overlapping points
