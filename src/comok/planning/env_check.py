@@ -25,8 +25,8 @@ the stick, an insert frame turned off the slot's axis sends the rope end into a 
 own ranking sees neither. On 20 held-out scenes each (``comok eval actions``,
 ``src/comok/policy/default/actions.md``) the first candidate in the checked order hung the mug in
 80% of them and inserted the rope in 90%, the policy's first in 50% and 80% (with the eighth
-fine-tune: 95% and 95%, 60% and 95%; with the fifth: 95% and 80%, 55% and 70%; with the fourth, which put the rope's insert frames at a
-random yaw: 95% and 50%, 50% and 25%).
+fine-tune: 95% and 95%, 60% and 95%; with the fifth: 95% and 80%, 55% and 70%; with the fourth,
+which put the rope's insert frames at a random yaw: 95% and 50%, 50% and 25%).
 
 :func:`rank_by_env_check` moves the candidates with more than ``max_points`` overlapping points
 behind the others, least overlap first, and among the clear ones puts those clear by ``room`` more
