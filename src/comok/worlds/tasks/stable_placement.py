@@ -296,10 +296,10 @@ def check_success(scene: TaskScene, executor: FloatingExecutor | None = None) ->
     return check_twice(scene, _standing, SETTLE)
 
 
-def _pose_judged(scene: TaskScene, T_w_obj: Pose) -> tuple[CheckResult | None, dict[str, float]]:
-    """Placed and standing at ``T_w_obj``: a failed :class:`CheckResult` (or ``None`` when both hold)
-    and the figures (the best stable frame's height [m] and tilt [deg], the move [m] and turn [deg]
-    from the scene pose)."""
+def _pose_judged(scene: TaskScene, T_w_obj: Pose) -> CheckResult:
+    """Whether the object at ``T_w_obj`` has been placed and stands, with the figures: the best
+    stable frame's index ``face``, its height [m] and tilt [deg], the move [m] and turn [deg] from the
+    scene pose."""
     info = scene.info
     T_w_rest = T_w_obj @ scene.world.objects[info["object"]].frame("stable").reshape(-1, 4, 4)
     over = np.all(np.abs(T_w_rest[:, :2, 3] - TABLE_CENTER) <= TABLE_HALF[:2], axis=1)  # over the table top
@@ -312,22 +312,22 @@ def _pose_judged(scene: TaskScene, T_w_obj: Pose) -> tuple[CheckResult | None, d
     figures = {"face": best, "height_m": float(heights[best]), "tilt_deg": float(tilts[best])}
     figures |= {"moved_m": moved, "turned_deg": turned}
     if moved < MOVED and turned < MOVED_DEG:
-        return CheckResult(False, f"object not placed: it moved only {moved * 1000:.0f} mm", figures), figures
+        return CheckResult(False, f"object not placed: it moved only {moved * 1000:.0f} mm", figures)
     if not over[best]:
-        return CheckResult(False, "object does not stand: placement point off the table", figures), figures
+        return CheckResult(False, "object does not stand: placement point off the table", figures)
     if heights[best] > HEIGHT_TOL or tilts[best] > TILT_TOL_DEG:
         return CheckResult(
             False, f"object does not stand: placement point {heights[best]:.3f} m, tilt {tilts[best]:.0f} deg", figures
-        ), figures
-    return None, figures
+        )
+    return CheckResult(True, f"object stands on face {best} (tilt {tilts[best]:.1f} deg)", figures)
 
 
 def placement_criteria(scene: TaskScene, chain: ActionChain, scratch: World | None = None) -> CheckResult:
     """The paper's three criteria for a generated placement, judged without physics: the object,
     moved from its scene pose by the last stage's object motion ``T_action[-1] @ inv(T_affordance)``,
-    has a stable frame whose origin lies over the table top and within :data:`HEIGHT_TOL` of it (1) and whose z axis
-    is within :data:`TILT_TOL_DEG` of world z (2), and penetrates no obstacle (3, to any depth, as the
-    ground truth's check); it must also have been moved (:data:`MOVED`). The grasp stage is not
+    has a stable frame whose origin lies over the table top and within :data:`HEIGHT_TOL` of it (1)
+    and whose z axis is within :data:`TILT_TOL_DEG` of world z (2), and penetrates no obstacle (3, to
+    any depth, as the ground truth's check); it must also have been moved (:data:`MOVED`). The grasp stage is not
     judged; :func:`check_success` after executing the chain judges the whole of it. ``scratch``: a
     :meth:`World.scratch` of the scene's world to reuse across candidates (the scene is not disturbed)."""
     obj = scene.info["object"]
@@ -335,28 +335,28 @@ def placement_criteria(scene: TaskScene, chain: ActionChain, scratch: World | No
     if place.manipulated != obj:
         return CheckResult(False, f"the last stage moves {place.manipulated!r}, not the {obj}")
     T_w_obj = place.object_motion()[-1] @ scene.info["T_w_obj"]
-    failed, figures = _pose_judged(scene, T_w_obj)
-    if failed is not None:
-        return failed
+    stands = _pose_judged(scene, T_w_obj)
+    if not stands:
+        return stands
     check = scratch or scene.world.scratch()
     check.set_pose(obj, T_w_obj)
     if check.penetrating(obj, scene.info["obstacles"], tol=0.0):
-        return CheckResult(False, "the placed object penetrates an obstacle", figures)
-    return CheckResult(True, "the placement meets the three criteria", figures)
+        return CheckResult(False, "the placed object penetrates an obstacle", stands.figures)
+    return CheckResult(True, "the placement meets the three criteria", stands.figures)
 
 
 def _standing(scene: TaskScene) -> CheckResult:
     w, info = scene.world, scene.info
     obj = info["object"]
-    failed, figures = _pose_judged(scene, w.pose(obj))
-    if failed is not None:
-        return failed
+    stands = _pose_judged(scene, w.pose(obj))
+    if not stands:
+        return stands
     touching = [o for o in info["obstacles"] if w.contacts(obj, o)]
     if touching:
-        return CheckResult(False, f"object touches {touching[0]}", figures)
+        return CheckResult(False, f"object touches {touching[0]}", stands.figures)
     if scene.gripper is not None and w.contacts(obj, scene.gripper.base_body):
-        return CheckResult(False, "object still touches the gripper", figures)
-    return CheckResult(True, f"object stands on face {figures['face']} (tilt {figures['tilt_deg']:.1f} deg)", figures)
+        return CheckResult(False, "object still touches the gripper", stands.figures)
+    return stands
 
 
 def perturb(chain: ActionChain, rng: np.random.Generator) -> ActionChain:
