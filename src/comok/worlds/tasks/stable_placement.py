@@ -309,8 +309,13 @@ def _pose_judged(scene: TaskScene, T_w_obj: Pose) -> CheckResult:
     moved = float(np.linalg.norm(T_w_obj[:3, 3] - info["T_w_obj"][:3, 3]))
     cos = (np.trace(info["T_w_obj"][:3, :3].T @ T_w_obj[:3, :3]) - 1.0) / 2.0
     turned = math.degrees(math.acos(float(np.clip(cos, -1.0, 1.0))))
-    figures = {"face": best, "height_m": float(heights[best]), "tilt_deg": float(tilts[best])}
-    figures |= {"moved_m": moved, "turned_deg": turned}
+    figures = {
+        "face": best,
+        "height_m": float(heights[best]),
+        "tilt_deg": float(tilts[best]),
+        "moved_m": moved,
+        "turned_deg": turned,
+    }
     if moved < MOVED and turned < MOVED_DEG:
         return CheckResult(False, f"object not placed: it moved only {moved * 1000:.0f} mm", figures)
     if not over[best]:
