@@ -3,7 +3,8 @@ task, each the full loop with the arm (:func:`comok.execution.episode.run_episod
 
 Run: ``.venv/bin/python benchmarks/bench_execution.py [--episodes 50] [--source policy|expert]
 [--tasks ...] [--model DIR] [--eta E] [--enough K] [--no-grasp-check]
-[--no-place-check] [--no-env-check] [--closed-loop] [--regions labels|grounding]``.
+[--no-place-check] [--no-env-check] [--closed-loop] [--no-search] [--regrasps N]
+[--regions labels|grounding]``.
 
 Per task: success rate, the failure taxonomy (no candidate planned: ``unreachable`` /
 ``in_collision`` / ``no_path``; executed but the check failed: ``grasp_slip`` when a held object
@@ -12,8 +13,12 @@ wall time of each step of the loop (perception, sampling, IK, planning, executio
 held-out seeds ``--first-seed`` .. ``+ episodes - 1``. With ``--closed-loop`` the table also
 gives, over the episodes that took a second look, the median distance [mm] of the held object
 from where the hand should have carried it (``carried``) and from where the tracking put it
-(``tracked``), both against the simulator's true pose. Every finished episode is appended to
-``benchmarks/results/execution_<source>.jsonl`` at once, and a rerun skips what is there
+(``tracked``), both against the simulator's true pose. ``searched / reached / succeeded``: episodes
+in which a held stage's last move stopped short and the executor searched
+(:mod:`comok.execution.search`), searches that then reached the target, and searched episodes
+that succeeded. ``regrasped / succeeded``: episodes whose first grasp closed on nothing and that
+looked and planned again (``EpisodeConfig.regrasps``), and how many of them succeeded. Every
+finished episode is appended to ``benchmarks/results/execution_<source>.jsonl`` at once, and a rerun skips what is there
 (resumable; ``--fresh`` starts over). Writes ``execution_<source>.json``, ``.md`` and ``.png``.
 """
 
@@ -31,6 +36,7 @@ from typing import Any
 from tqdm import tqdm
 
 from comok.execution.episode import OUTCOMES, REGION_SOURCES, TIMING_KEYS, EpisodeConfig, run_episode
+from comok.execution.search import SearchConfig
 from comok.fileio import atomic_write_text
 from comok.tasks import TASK_NAMES
 
@@ -73,6 +79,16 @@ def summarise(rows: Sequence[dict[str, Any]], tasks: Sequence[str]) -> dict[str,
             "median_seconds": {k: statistics.median(r["timings"][k] for r in mine) for k in TIMING_KEYS},
             "failed_seeds": [r["seed"] for r in mine if r["outcome"] != "success"],
         }
+        searches = [sr for r in mine for sr in r.get("searches", [])]
+        out[task]["searches"] = {
+            "episodes": sum(bool(r.get("searches")) for r in mine),
+            "reached": sum(sr["reached"] is not None for sr in searches),
+            "succeeded": sum(bool(r.get("searches")) and r["success"] for r in mine),
+        }
+        out[task]["regrasped"] = {
+            "episodes": sum(r.get("regrasps", 0) > 0 for r in mine),
+            "succeeded": sum(r.get("regrasps", 0) > 0 and r["success"] for r in mine),
+        }
         looks = [t for r in mine for t in r.get("tracking", []) if "tracked_error_mm" in t]
         if looks:
             out[task]["tracking"] = {
@@ -86,14 +102,21 @@ def summarise(rows: Sequence[dict[str, Any]], tasks: Sequence[str]) -> dict[str,
 
 def markdown(summary: dict[str, dict[str, Any]], meta: dict[str, Any]) -> str:
     head = "| task | episodes | success | target | " + " | ".join(OUTCOMES[1:]) + " | "
-    head += " | ".join(f"{k} [s]" for k in TIMING_KEYS) + " | held object carried / tracked [mm] |"
-    lines = [head, "|" + "---|" * (5 + len(OUTCOMES) - 1 + len(TIMING_KEYS))]
+    head += (
+        " | ".join(f"{k} [s]" for k in TIMING_KEYS)
+        + " | held object carried / tracked [mm] | searched / reached / succeeded |"
+    )
+    lines = [head, "|" + "---|" * (6 + len(OUTCOMES) - 1 + len(TIMING_KEYS))]
     for task, s in summary.items():
         row = [task, str(s["episodes"]), f"{s['success_rate']:.0%}", f"{s['target']:.0%}"]
         row += [str(s["outcomes"][k]) for k in OUTCOMES[1:]]
         row += [f"{s['median_seconds'][k]:.2f}" for k in TIMING_KEYS]
         tr = s.get("tracking")
         row.append("-" if tr is None else f"{tr['carried_error_mm']:.1f} / {tr['tracked_error_mm']:.1f}")
+        se = s.get("searches", {"episodes": 0, "reached": 0, "succeeded": 0})
+        row.append(f"{se['episodes']} / {se['reached']} / {se['succeeded']}")
+        rg = s.get("regrasped", {"episodes": 0, "succeeded": 0})
+        row.append(f"{rg['episodes']} / {rg['succeeded']}")
         lines.append("| " + " | ".join(row) + " |")
     return (
         f"# Overall execution ({meta['source']})\n\nHeld-out scenes, seeds {meta['first_seed']}.."
@@ -143,6 +166,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--no-place-check", action="store_true", help="do not demote candidates with a blocked release")
     ap.add_argument("--no-env-check", action="store_true", help="do not demote candidates moving through their o_env")
     ap.add_argument("--closed-loop", action="store_true", help="look again at a held object before its stage")
+    ap.add_argument("--no-search", action="store_true", help="release where a contact move stopped short")
+    ap.add_argument("--regrasps", type=int, default=EpisodeConfig.regrasps, help="new looks after an empty grasp")
     ap.add_argument(
         "--regions", choices=REGION_SOURCES, default="labels", help="stage regions from labels or grounding"
     )
@@ -161,6 +186,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         env_check=not args.no_env_check,
         regions=args.regions,
         closed_loop=args.closed_loop,
+        search=None if args.no_search else SearchConfig(),
+        regrasps=args.regrasps,
     )
     policy = None
     if args.source == "policy":
@@ -203,6 +230,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             "env_check": cfg.env_check,
             "regions": cfg.regions,
             "closed_loop": cfg.closed_loop,
+            "search": cfg.search is not None,
+            "regrasps": cfg.regrasps,
         },
         "machine": f"{platform.machine()}, {platform.processor() or 'cpu'}",
     }

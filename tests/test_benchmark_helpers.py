@@ -50,3 +50,23 @@ def test_yaw_to_axis_treats_the_true_frames_as_axes() -> None:
     truth = np.stack([frame(0.0, 0.0, math.radians(20.0))])
     frames = np.stack([frame(1.0, 2.0, math.radians(a)) for a in (20.0, 35.0, 200.0, -60.0, 110.0)])
     assert np.allclose(yaw_to_axis(frames, truth), [0.0, 15.0, 0.0, 80.0, 90.0])
+
+
+def test_execution_summary_counts_searches_and_regrasps() -> None:
+    bench = load("bench_execution")
+    timings = dict.fromkeys(("perception", "sampling", "ik", "planning", "execution"), 1.0)
+    search = {"stage": 1, "shortfall": 0.02, "tries": 1, "reached": [-0.004, 0.0]}
+    rows = [
+        {"task": "cable_insertion", "seed": 0, "outcome": "success", "success": True, "timings": timings,
+         "searches": [search], "regrasps": 0},
+        {"task": "cable_insertion", "seed": 1, "outcome": "task_failed", "success": False, "timings": timings,
+         "searches": [{**search, "reached": None}], "regrasps": 1},
+        {"task": "cable_insertion", "seed": 2, "outcome": "success", "success": True, "timings": timings},
+    ]  # fmt: skip
+    s = bench.summarise(rows, ["cable_insertion"])["cable_insertion"]
+    assert s["success_rate"] == 2 / 3 and s["failed_seeds"] == [1]
+    assert s["searches"] == {"episodes": 2, "reached": 1, "succeeded": 1}
+    assert s["regrasped"] == {"episodes": 1, "succeeded": 0}
+    meta = {"source": "policy", "first_seed": 0, "episodes": 3, "commit": "x", "config": {}, "machine": "m"}
+    table = bench.markdown({"cable_insertion": s}, meta)
+    assert "| 2 / 1 / 1 | 1 / 0 |" in table

@@ -128,6 +128,34 @@ def test_a_grasp_that_closes_on_air_is_found_empty_after_the_lift() -> None:
     assert not task_module("mug_on_rack").check_success(scene, executor).success
 
 
+def test_a_grasp_that_closed_on_air_is_tried_again_from_a_new_look() -> None:
+    """The expert's grasps 8 cm too high close on air; the fingers end closed (no contact sensing
+    needed), so the arm goes back to where it first looked, looks again, samples with the shipped
+    policy, plans from there and grasps again: this time the fingers stop on the mug."""
+    from comok.execution.episode import EpisodeResult, _first_lift, _grasp_until_held, hand_empty
+
+    up = np.eye(4)
+    up[2, 3] = 0.08
+    chains = [
+        ActionChain((Stage.gripper(c.stages[0].task, up @ c.stages[0].T_action_seq), *c.stages[1:]))
+        for c in ground_truth(sample_scene("mug_on_rack", 0))[:4]
+    ]
+    scene, arm, ik = arm_scene("mug_on_rack", 0)
+    plan = select_plan(arm, ik, chains, arm.current_joints()).plan
+    assert plan is not None
+    lift = _first_lift(plan)
+    assert lift is not None and plan.segments[lift - 1].kind == "close"
+    executor = ArmExecutor(arm, ik, on_grip=scene.info.get("on_grip"))
+    result = EpisodeResult("mug_on_rack", 0, "no_path", "", dict.fromkeys(TIMING_KEYS, 0.0))
+    cfg = EpisodeConfig(regrasps=1)
+    new_plan, first, observed = _grasp_until_held(scene, executor, plan, None, cfg, None, None, result)
+    assert result.regrasps == 1 and new_plan is not plan and observed is not None
+    assert not hand_empty(executor) and first == _first_lift(new_plan) + 1
+    assert result.timings["sampling"] > 0 and result.timings["planning"] > 0
+    executor.execute(new_plan, first=first)
+    assert executor.lost is None  # the hold checks of the new plan found the mug in the hand
+
+
 def test_policy_episode_reports_an_outcome_and_timings() -> None:
     result = run_episode("mug_on_rack", 1, EpisodeConfig(candidates=8, steps=4, max_tries=2))
     assert result.outcome in OUTCOMES
@@ -174,6 +202,8 @@ def test_comok_run_bad_arguments(tmp_path: Path, capsys: pytest.CaptureFixture[s
 
 
 def test_episode_config_is_validated() -> None:
+    with pytest.raises(InvalidInputError, match="regrasps"):
+        EpisodeConfig(regrasps=-1)
     with pytest.raises(ValueError, match="source"):
         EpisodeConfig(source="oracle")
     with pytest.raises(ValueError, match="max_tries"):

@@ -21,6 +21,8 @@ def register(sub: Any) -> None:
     p.add_argument("--steps", type=int, default=8, help="sampler steps (default 8)")
     p.add_argument("--closed-loop", action="store_true",
                    help="look again at a held object before its stage, re-target the stage")  # fmt: skip
+    p.add_argument("--no-search", action="store_true",
+                   help="release where a held stage's last move stopped short (no back-off and retry)")  # fmt: skip
     p.add_argument("--render", metavar="VIDEO", help="write the execution as a .gif or .mp4")
     p.add_argument("--json", metavar="FILE", help="write the episode record as JSON")
     p.set_defaults(run=run)
@@ -28,6 +30,7 @@ def register(sub: Any) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from comok.execution.episode import EpisodeConfig, run_episode
+    from comok.execution.search import SearchConfig
     from comok.fileio import atomic_write_text
     from comok.planning.task_planner import SentencePlanner
     from comok.policy.checkpoint import load_default_policy, load_policy
@@ -43,6 +46,7 @@ def run(args: argparse.Namespace) -> int:
         candidates=args.candidates,
         steps=args.steps,
         closed_loop=args.closed_loop,
+        search=None if args.no_search else SearchConfig(),
     )
     policy = None
     if args.source == "policy":
@@ -57,6 +61,18 @@ def run(args: argparse.Namespace) -> int:
         done = "re-targeted" if look.trusted and not look.reason else f"kept the plan: {look.reason}"
         off = f"{look.shift_mm:.1f} mm / {look.shift_deg:.1f} deg"
         print(f"closed loop: the {look.name} was {off} from where the hand carried it; {done}")
+    if result.regrasps:
+        print(f"regrasp: the fingers closed on nothing; looked and planned again {result.regrasps} time(s)")
+    for sr in result.searches:
+        how = (
+            f"reached at offset {sr.reached[0] * 1000:+.0f}, {sr.reached[1] * 1000:+.0f} mm"
+            if sr.reached
+            else "did not reach"
+        )
+        print(
+            f"search: stage {sr.stage + 1}'s last move stopped {sr.shortfall * 1000:.0f} mm short;"
+            f" {sr.tries} tries, {how}"
+        )
     if args.render:
         print(f"video: {args.render}")
     if args.json:

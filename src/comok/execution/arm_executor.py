@@ -22,6 +22,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
+from comok.execution.search import SearchConfig, SearchRecord, search_contact
 from comok.geometry.numpy_api import inverse
 from comok.planning.arm import ArmScene
 from comok.planning.chain_motion import ChainPlan, Segment
@@ -74,6 +75,9 @@ class ArmExecutor:
     holds: list[HoldCheck] = field(default_factory=list)
     closed_at: dict[int, Pose] = field(default_factory=dict)
     """The measured TCP pose when the fingers closed, by stage."""
+    search: SearchConfig | None = None
+    """Search when a held stage's last move stops short (:mod:`comok.execution.search`); None: off."""
+    searches: list[SearchRecord] = field(default_factory=list)
 
     def __post_init__(self) -> None:
         mujoco = require_mujoco()
@@ -143,10 +147,16 @@ class ArmExecutor:
         """Run the segments ``first .. stop - 1`` of ``plan`` (default: all); returns the wall time [s]."""
         start = time.perf_counter()
         previous = plan.segments[first - 1] if first > 0 else None
-        for segment in plan.segments[first:stop]:
+        segments = plan.segments
+        for index in range(first, len(segments) if stop is None else stop):
+            segment = segments[index]
             if segment.kind == "release":
                 self._check_hold(plan, segment.stage, "before release")
             self.run_segment(segment)
+            if self.search is not None and index + 1 < len(segments) and segments[index + 1].kind == "release":
+                record = search_contact(self, plan, index, self.search)
+                if record is not None:
+                    self.searches.append(record)
             if previous is not None and previous.kind == "close":  # the lift after a grasp
                 self._check_hold(plan, segment.stage + 1, "after lift")
             previous = segment

@@ -33,12 +33,16 @@ import numpy as np
 from comok.action import ActionChain
 from comok.errors import MOTION_FAILURES, ComokError, InvalidInputError, MotionError
 from comok.execution.closed_loop import Tracking, TrackingConfig
+from comok.execution.search import SearchConfig, SearchRecord
 from comok.planning.motion import MotionConfig
 
 SOURCES = ("policy", "expert")
 REGION_SOURCES = ("labels", "grounding")
 OUTCOMES = ("success", "perception_failed", *MOTION_FAILURES, "grasp_slip", "task_failed")
 TIMING_KEYS = ("perception", "sampling", "ik", "planning", "execution")
+EMPTY_OPENING = 0.001  # [m]
+"""Closed fingers nearer than this hold nothing: after a mug's grasp the fingers stay 6.8 - 7.0 mm
+apart (held-out mug episodes 0 and 1), where they closed on nothing they came to 0.0 mm (24, 38)."""
 
 
 @dataclass(frozen=True)
@@ -70,6 +74,11 @@ class EpisodeConfig:
             grounding, the env and release checks read the grounded regions (one instance per
             region; with several they see no labels).
         motion: Motion generation settings.
+        regrasps: When the fingers closed on nothing at the first grasp of a rigid object (seen
+            from their opening after the lift, :func:`hand_empty`), look again and sample and plan
+            the task anew from there, at most this many times (policy source; 0: never).
+        search: When a held stage's last move (insert, hang, place) stops short of its target,
+            back off and try again a little to the side (:mod:`comok.execution.search`); None: off.
     """
 
     split: str = "heldout"
@@ -86,6 +95,8 @@ class EpisodeConfig:
     regions: str = "labels"
     motion: MotionConfig = field(default_factory=MotionConfig)
     tracking: TrackingConfig = field(default_factory=TrackingConfig)
+    search: SearchConfig | None = field(default_factory=SearchConfig)
+    regrasps: int = 1
 
     def __post_init__(self) -> None:
         if self.split not in ("train", "heldout"):
@@ -98,6 +109,8 @@ class EpisodeConfig:
             )
         if not 0.0 <= self.eta <= 1.0:
             raise InvalidInputError("eta", f"must be in [0, 1], got {self.eta!r}")
+        if not isinstance(self.regrasps, int) or self.regrasps < 0:
+            raise InvalidInputError("regrasps", f"must be an integer >= 0, got {self.regrasps!r}")
         for name in ("candidates", "steps", "max_tries", "enough"):
             value = getattr(self, name)
             if not isinstance(value, int) or value < 1:
@@ -122,6 +135,8 @@ class EpisodeResult:
     failures: dict[str, int] = field(default_factory=dict)
     holds: list[Any] = field(default_factory=list)  # HoldCheck per check while executing
     tracking: list[Tracking] = field(default_factory=list)  # the closed loop's second looks
+    searches: list[SearchRecord] = field(default_factory=list)  # contact moves that stopped short
+    regrasps: int = 0  # new tries after the fingers closed on nothing
     cloud: Any = None  # the observed PointCloud (policy source)
 
     @property
@@ -147,6 +162,8 @@ class EpisodeResult:
             "failures": self.failures,
             "holds": [{"stage": h.stage, "when": h.when, "held": h.held} for h in self.holds],
             "tracking": [tr.to_dict() for tr in self.tracking],
+            "searches": [sr.to_dict() for sr in self.searches],
+            "regrasps": self.regrasps,
         }
 
 
@@ -163,9 +180,7 @@ def run_episode(
     ``sentence`` the task sentence the planner reads (default: the scene's own)."""
     from comok.execution.arm_executor import ArmExecutor
     from comok.planning.arm import ArmScene
-    from comok.planning.chain_motion import select_plan
     from comok.planning.ik import IKSolver
-    from comok.planning.ordering import order_candidates
     from comok.worlds.recording import Recorder
     from comok.worlds.tasks import sample_scene, task_module
 
@@ -176,6 +191,10 @@ def run_episode(
     robot = scene.world.robot
     assert robot is not None and scene.gripper is not None
     if cfg.source == "policy":
+        if policy is None:
+            from comok.policy.checkpoint import load_default_policy
+
+            policy = load_default_policy()
         try:
             chains, cloud, env, labelled = _policy_candidates(
                 scene, sentence or scene.task_text, cfg, policy, timings, start
@@ -186,37 +205,30 @@ def run_episode(
         chains, cloud, env, labelled = _expert_candidates(task, seed, cfg.split), None, [], None
         timings["sampling"] = time.perf_counter() - start
     result = EpisodeResult(task, seed, "no_path", "", timings, chains, cloud=cloud)
-
-    t = time.perf_counter()
-    observed = cloud.without_robot() if cloud is not None else None
-    tiers = None
-    if observed is not None:
-        ordered = order_candidates(chains, observed, env, cfg.grasp_check, cfg.place_check, cfg.env_check, labelled)
-        chains, tiers = ordered.chains, ordered.tiers
-        result.candidates = chains
     arm = ArmScene(scene.world, robot, scene.gripper)
     ik = IKSolver(robot, arm.T_w_base)
-    selection = select_plan(arm, ik, chains, arm.current_joints(), cfg.motion, cfg.max_tries, cfg.enough, tiers)
-    timings["ik"] = ik.seconds
-    timings["planning"] = time.perf_counter() - t - ik.seconds
-    result.failures = dict(Counter(failure.kind for _, failure in selection.failures))
+    selection, observed = _select(arm, ik, chains, cloud, env, labelled, arm.current_joints(), cfg, result)
     if selection.plan is None:
-        result.outcome = selection.dominant_failure or "no_path"
-        first = selection.failures[0][1] if selection.failures else None
-        result.reason = f"no feasible candidate among {selection.tried}" + (f"; first: {first}" if first else "")
         return result
     result.chosen = selection.index
 
     t = time.perf_counter()
-    counted = timings["perception"] + timings["planning"]  # the closed loop adds to both while executing
-    executor = ArmExecutor(arm, ik, cfg.motion, on_grip=scene.info.get("on_grip"))
+    counted = sum(timings.values())  # the closed loop and a new grasp add to them while executing
+    executor = ArmExecutor(arm, ik, cfg.motion, on_grip=scene.info.get("on_grip"), search=cfg.search)
     recorder = Recorder(scene.world) if render is not None else None
     with recorder if recorder is not None else contextlib.nullcontext():
         try:
+            plan, first = selection.plan, 0
+            held = {s.manipulated for s in plan.chain.stages if not s.is_gripper and not s.deformable}
+            looked = {name: scene.world.pose(name) for name in held}  # simulation-only truth figures
+            if cfg.source == "policy" and cfg.regrasps > 0:
+                plan, first, observed = _grasp_until_held(
+                    scene, executor, plan, observed, cfg, policy, sentence, result, looked
+                )
             if cfg.closed_loop and observed is not None:
-                result.tracking = execute_closed_loop(scene, executor, selection.plan, observed, cfg, timings)
+                result.tracking = execute_closed_loop(scene, executor, plan, observed, cfg, timings, first, looked)
             else:
-                executor.execute(selection.plan)
+                executor.execute(plan, first=first)
             check = task_module(task).check_success(scene, executor)
             result.outcome = "success" if check.success else "task_failed"
             result.reason, result.figures = check.reason, dict(check.figures)
@@ -225,23 +237,134 @@ def run_episode(
                 result.outcome, result.reason = "grasp_slip", f"{lost.describe()}; {check.reason}"
         except MotionError as err:  # a move inside the success check (lift and shake) was not possible
             result.outcome, result.reason = "task_failed", f"success check could not move the hand: {err}"
-    loop = timings["perception"] + timings["planning"] - counted
+    loop = sum(timings.values()) - counted
     timings["execution"] = time.perf_counter() - t - loop
     result.sim_seconds = executor.sim_seconds
     result.holds = list(executor.holds)
+    result.searches = list(executor.searches)
     if recorder is not None and render is not None:
         recorder.save(render)
     return result
 
 
+def _select(
+    arm: Any,
+    ik: Any,
+    chains: list[ActionChain],
+    cloud: Any,
+    env: list[str | None],
+    labelled: Any,
+    q_start: Any,
+    cfg: EpisodeConfig,
+    result: EpisodeResult,
+) -> tuple[Any, Any]:
+    """Order ``chains`` by the cloud checks and select a plan from ``q_start``; the planning time
+    (IK apart) is added to ``result.timings``, the ordered candidates and failures are recorded,
+    and without a feasible plan ``result`` gets the failure. Returns the selection and the cloud
+    without the robot's points (None for expert chains)."""
+    from comok.planning.chain_motion import select_plan
+    from comok.planning.ordering import order_candidates
+
+    t = time.perf_counter()
+    ik_before = ik.seconds
+    observed = cloud.without_robot() if cloud is not None else None
+    tiers = None
+    if observed is not None:
+        ordered = order_candidates(chains, observed, env, cfg.grasp_check, cfg.place_check, cfg.env_check, labelled)
+        chains, tiers = ordered.chains, ordered.tiers
+    result.candidates = chains
+    selection = select_plan(arm, ik, chains, q_start, cfg.motion, cfg.max_tries, cfg.enough, tiers)
+    result.timings["ik"] += ik.seconds - ik_before
+    result.timings["planning"] += time.perf_counter() - t - (ik.seconds - ik_before)
+    result.failures = dict(Counter(failure.kind for _, failure in selection.failures))
+    if selection.plan is None:
+        result.outcome = selection.dominant_failure or "no_path"
+        first = selection.failures[0][1] if selection.failures else None
+        result.reason = f"no feasible candidate among {selection.tried}" + (f"; first: {first}" if first else "")
+    return selection, observed
+
+
+def _grasp_until_held(
+    scene: Any, executor: Any, plan: Any, observed: Any, cfg: EpisodeConfig, policy: Any, sentence: str | None,
+    result: EpisodeResult, looked: dict[str, Any] | None = None,
+) -> tuple[Any, int, Any]:  # fmt: skip
+    """Execute ``plan`` up to the lift after its first grasp of a rigid object; while the fingers
+    then closed on nothing (:func:`hand_empty`), move the arm back to where it first looked, look
+    again, and sample and plan the whole task anew from there, at most ``cfg.regrasps`` times.
+    Returns the plan in force, the index of its next segment and its observed cloud;
+    ``result.regrasps`` counts the new tries. ``looked``: true object poses by name (simulation
+    only), updated to those at the new look."""
+    from comok.planning.motion import plan_free
+
+    lift = _first_lift(plan)
+    while lift is not None:
+        executor.execute(plan, stop=lift + 1)
+        if not hand_empty(executor) or result.regrasps >= cfg.regrasps:
+            return plan, lift + 1, observed
+        result.regrasps += 1
+        executor.holds.clear()  # the hold checks are those of the plan in force
+        start = time.perf_counter()
+        try:  # out of the cameras' way first: the arm where it was at the first look
+            executor.arm.refresh()
+            home = plan_free(executor.arm, executor.q_cmd, plan.q_start, None, cfg.motion, what="back to look again")
+        except MotionError:
+            return plan, lift + 1, observed
+        result.timings["planning"] += time.perf_counter() - start
+        executor.follow(home, cfg.motion.velocity)
+        start = time.perf_counter()
+        if looked is not None:
+            looked.update({name: scene.world.pose(name) for name in looked})
+        try:
+            chains, cloud, env, labelled = _policy_candidates(
+                scene, sentence or scene.task_text, cfg, policy, result.timings, start
+            )
+        except ComokError:
+            return plan, lift + 1, observed  # nothing to try instead: the first plan goes on
+        selection, seen = _select(executor.arm, executor.ik, chains, cloud, env, labelled, executor.q_cmd, cfg, result)
+        if selection.plan is None:
+            return plan, lift + 1, observed
+        plan, observed, result.chosen = selection.plan, seen, selection.index
+        lift = _first_lift(plan)
+    return plan, 0, observed
+
+
+def _first_lift(plan: Any) -> int | None:
+    """Index of the lift that follows ``plan``'s first grasp when a rigid held stage comes next."""
+    stages = plan.chain.stages
+    for i, segment in enumerate(plan.segments[:-1]):
+        if segment.kind == "close":
+            nxt = segment.stage + 1
+            if nxt < len(stages) and not stages[nxt].is_gripper and not stages[nxt].deformable:
+                return i + 1
+            return None
+    return None
+
+
+def hand_empty(executor: Any) -> bool:
+    """Whether the closed fingers hold nothing: their opening [m] is under :data:`EMPTY_OPENING`
+    (the arm's own finger joints, no contact sensing)."""
+    from comok.worlds.gripper import gripper_opening
+
+    return gripper_opening(executor.world.model, executor.world.data, executor.handles) < EMPTY_OPENING
+
+
 def execute_closed_loop(
-    scene: Any, executor: Any, plan: Any, observed: Any, cfg: EpisodeConfig, timings: dict[str, float]
+    scene: Any,
+    executor: Any,
+    plan: Any,
+    observed: Any,
+    cfg: EpisodeConfig,
+    timings: dict[str, float],
+    first: int = 0,
+    looked: dict[str, Any] | None = None,
 ) -> list[Tracking]:
     """Execute ``plan``, stopping at the lead-in of its first rigid held-object stage to look
     again and re-plan the rest from there (:mod:`comok.execution.closed_loop`); falls back to the
     plan's own moves when the object is not seen well enough or the re-targeted rest cannot be
     planned. ``observed``: the first cloud without the robot's points. The second look's time is
-    added to ``timings["perception"]``, the re-planning's to ``timings["planning"]``."""
+    added to ``timings["perception"]``, the re-planning's to ``timings["planning"]``. ``first``:
+    the plan's segments before it have run; ``looked``: the held objects' true poses when
+    ``observed`` was taken (simulation only, for the truth figures; default: now)."""
     from comok.execution.closed_loop import retarget, track_held, truth_errors
     from comok.geometry.numpy_api import inverse
     from comok.planning.arm import Attachment
@@ -261,13 +384,13 @@ def execute_closed_loop(
         ),
         None,
     )
-    if k is None:
-        executor.execute(plan)
+    if k is None or k < first:
+        executor.execute(plan, first=first)
         return []
     stage = segments[k].stage
     held = plan.held[stage]
-    T_w_obj_start = scene.world.pose(held.name)  # for the simulation-only truth figures
-    executor.execute(plan, stop=k)
+    T_w_obj_start = (looked or {}).get(held.name, scene.world.pose(held.name))  # simulation-only truth
+    executor.execute(plan, first=first, stop=k)
     t = time.perf_counter()
     now = scene.world.observe(default_cameras()).without_robot()
     T_close = executor.closed_at[max(i for i in executor.closed_at if i < stage)]
@@ -320,11 +443,11 @@ def _policy_candidates(
         cloud = unlabelled(cloud)
     plan = SentencePlanner(texts=policy.texts).plan(sentence, objects=cloud.names)
     t = time.perf_counter()
-    timings["perception"] = t - start
+    timings["perception"] += t - start
     sampler = SamplerConfig(num_candidates=cfg.candidates, steps=cfg.steps, eta=cfg.eta)
     regions: list[Any] = []
     chains = predict_cloud(policy, cloud, plan, sampler, scene.seed, grounder, regions)
-    timings["sampling"] = time.perf_counter() - t
+    timings["sampling"] += time.perf_counter() - t
     return chains, cloud, [stage.env for stage in plan.stages], regions[0] if regions else None
 
 

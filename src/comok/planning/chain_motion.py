@@ -2,7 +2,8 @@
 and the paper's selection among candidate chains (feasible first, then the shortest joint path).
 
 Per stage, in the order the floating-gripper expert uses (:class:`comok.worlds.floating.FloatingExecutor`):
-a gripper stage opens the fingers as wide as the grasp allows, a collision-free free move goes to
+a gripper stage opens the fingers as wide as the grasp allows (a grasp where every opening touches
+the scene is in collision: the fingers would arrive closed), a collision-free free move goes to
 the stage's lead-in pose (:func:`comok.worlds.floating.lead_in`, 6 cm before the first frame),
 straight moves go through every frame, then the fingers close and the object is lifted
 :data:`LIFT` [m]. A held-object stage does the same with the object attached (its pose relative to
@@ -19,7 +20,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from comok.action import ActionChain
-from comok.errors import InvalidInputError, MotionError
+from comok.errors import InCollisionError, InvalidInputError, MotionError
 from comok.geometry.numpy_api import inverse
 from comok.planning.arm import ArmScene, Attachment
 from comok.planning.ik import IKSolver
@@ -105,6 +106,8 @@ def plan_chain(
         if stage.is_gripper:
             q_grasp = ik.solve(T_w_tcp[-1], q_leads[0], what=f"{name} grasp")
             release_opening = _preshape(scene, q_grasp)
+            if release_opening <= 0.0:  # the fingers would arrive closed and close on nothing
+                raise InCollisionError(f"{name} grasp", "the fingers touch the scene at every opening")
             plan.segments.append(Segment("open", i, opening=release_opening))
         free, straight = _reach(scene, ik, q, q_leads, T_w_tcp, attached, cfg, name)
         plan.segments += [Segment("free", i, free), Segment("straight", i, straight)]
