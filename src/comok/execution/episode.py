@@ -4,7 +4,11 @@ observe (ray-cast point cloud) -> task planner -> policy (candidate chains) -> g
 checks on the cloud -> end-effector targets, IK, collision-free paths and candidate selection -> execution by
 the position-controlled arm -> the task's success check. With ``closed_loop`` (opt-in) the arm stops at the
 lead-in of a held-object stage, looks again and re-targets the rest of the chain to where the
-object is seen in the hand (:mod:`comok.execution.closed_loop`).
+object is seen in the hand (:mod:`comok.execution.closed_loop`). Two recoveries are on by
+default: when the fingers closed on nothing at the first grasp of a rigid object (seen from their
+opening after the lift), the arm goes back, looks again and the task is sampled and planned anew
+(``regrasps``); when a held stage's last move stops short in contact, the executor backs off and
+tries again to the side (``search``, :mod:`comok.execution.search`).
 
 ``source="expert"`` replaces the perception and policy steps by the scene's ground-truth label set
 (computed in a floating-gripper twin of the same seeded scene, shuffled by the seed): it measures
@@ -291,41 +295,57 @@ def _grasp_until_held(
     """Execute ``plan`` up to the lift after its first grasp of a rigid object; while the fingers
     then closed on nothing (:func:`hand_empty`), move the arm back to where it first looked, look
     again, and sample and plan the whole task anew from there, at most ``cfg.regrasps`` times.
-    Returns the plan in force, the index of its next segment and its observed cloud;
+    Returns the plan in force, the index of its next segment (past its end when the hand is empty
+    and no new plan was found: nothing of it is left to do) and its observed cloud;
     ``result.regrasps`` counts the new tries. ``looked``: true object poses by name (simulation
     only), updated to those at the new look."""
-    from comok.planning.motion import plan_free
-
     lift = _first_lift(plan)
     while lift is not None:
         executor.execute(plan, stop=lift + 1)
         if not hand_empty(executor) or result.regrasps >= cfg.regrasps:
             return plan, lift + 1, observed
         result.regrasps += 1
+        again = _look_again(scene, executor, plan, cfg, policy, sentence, result, looked)
+        if again is None:
+            return plan, len(plan.segments), observed
         executor.holds.clear()  # the hold checks are those of the plan in force
-        start = time.perf_counter()
-        try:  # out of the cameras' way first: the arm where it was at the first look
-            executor.arm.refresh()
-            home = plan_free(executor.arm, executor.q_cmd, plan.q_start, None, cfg.motion, what="back to look again")
-        except MotionError:
-            return plan, lift + 1, observed
-        result.timings["planning"] += time.perf_counter() - start
-        executor.follow(home, cfg.motion.velocity)
-        start = time.perf_counter()
-        if looked is not None:
-            looked.update({name: scene.world.pose(name) for name in looked})
-        try:
-            chains, cloud, env, labelled = _policy_candidates(
-                scene, sentence or scene.task_text, cfg, policy, result.timings, start
-            )
-        except ComokError:
-            return plan, lift + 1, observed  # nothing to try instead: the first plan goes on
-        selection, seen = _select(executor.arm, executor.ik, chains, cloud, env, labelled, executor.q_cmd, cfg, result)
-        if selection.plan is None:
-            return plan, lift + 1, observed
-        plan, observed, result.chosen = selection.plan, seen, selection.index
+        (plan, result.chosen), observed = again
         lift = _first_lift(plan)
     return plan, 0, observed
+
+
+def _look_again(
+    scene: Any, executor: Any, plan: Any, cfg: EpisodeConfig, policy: Any, sentence: str | None,
+    result: EpisodeResult, looked: dict[str, Any] | None,
+) -> tuple[tuple[Any, int | None], Any] | None:  # fmt: skip
+    """The arm back where ``plan`` started (out of the cameras' way), a new observation, the
+    policy's candidates and a plan from there: ``((plan, index), observed)``, or None when any
+    step fails (``result`` keeps the first selection's candidates then)."""
+    from comok.planning.motion import plan_free
+
+    start = time.perf_counter()
+    try:
+        executor.arm.refresh()
+        home = plan_free(executor.arm, executor.q_cmd, plan.q_start, None, cfg.motion, what="back to look again")
+    except MotionError:
+        return None
+    result.timings["planning"] += time.perf_counter() - start
+    executor.follow(home, cfg.motion.velocity)
+    if looked is not None:
+        looked.update({name: scene.world.pose(name) for name in looked})
+    start = time.perf_counter()
+    try:
+        chains, cloud, env, labelled = _policy_candidates(
+            scene, sentence or scene.task_text, cfg, policy, result.timings, start
+        )
+    except ComokError:
+        return None
+    first = result.candidates
+    selection, seen = _select(executor.arm, executor.ik, chains, cloud, env, labelled, executor.q_cmd, cfg, result)
+    if selection.plan is None:
+        result.candidates = first
+        return None
+    return (selection.plan, selection.index), seen
 
 
 def _first_lift(plan: Any) -> int | None:
