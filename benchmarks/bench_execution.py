@@ -104,9 +104,9 @@ def markdown(summary: dict[str, dict[str, Any]], meta: dict[str, Any]) -> str:
     head = "| task | episodes | success | target | " + " | ".join(OUTCOMES[1:]) + " | "
     head += (
         " | ".join(f"{k} [s]" for k in TIMING_KEYS)
-        + " | held object carried / tracked [mm] | searched / reached / succeeded |"
+        + " | held object carried / tracked [mm] | searched / reached / succeeded | regrasped / succeeded |"
     )
-    lines = [head, "|" + "---|" * (6 + len(OUTCOMES) - 1 + len(TIMING_KEYS))]
+    lines = [head, "|" + "---|" * head[1:].count("|")]
     for task, s in summary.items():
         row = [task, str(s["episodes"]), f"{s['success_rate']:.0%}", f"{s['target']:.0%}"]
         row += [str(s["outcomes"][k]) for k in OUTCOMES[1:]]

@@ -69,4 +69,7 @@ def test_execution_summary_counts_searches_and_regrasps() -> None:
     assert s["regrasped"] == {"episodes": 1, "succeeded": 0}
     meta = {"source": "policy", "first_seed": 0, "episodes": 3, "commit": "x", "config": {}, "machine": "m"}
     table = bench.markdown({"cable_insertion": s}, meta)
-    assert "| 2 / 1 / 1 | 1 / 0 |" in table
+    head, rule, row = [line for line in table.splitlines() if line.startswith("|")]
+    assert head.endswith("| searched / reached / succeeded | regrasped / succeeded |")
+    assert head.count("|") == rule.count("|") == row.count("|")
+    assert row.endswith("| 2 / 1 / 1 | 1 / 0 |")
