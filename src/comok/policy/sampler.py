@@ -14,12 +14,11 @@ the middle of a mode score higher than those between modes or at its fringe.
 from __future__ import annotations
 
 from dataclasses import dataclass, replace
-from typing import Any
 
 import torch
 
 from comok.errors import InvalidInputError
-from comok.policy.diffusion import NoiseSchedule, add_noise, apply_tangent, denormalise, sample
+from comok.policy.diffusion import NoiseSchedule, add_noise, sample
 from comok.policy.model import ComokPolicy, PolicyInputs, SceneMemory
 
 
@@ -38,7 +37,6 @@ class SamplerConfig:
     steps: int = 8
     eta: float = 1.0
     rank_levels: tuple[float, ...] = (0.01, 0.03)
-    refine: tuple[float, ...] = ()
 
     def __post_init__(self) -> None:
         if not isinstance(self.num_candidates, int) or self.num_candidates < 1:
@@ -49,8 +47,6 @@ class SamplerConfig:
             raise InvalidInputError("eta", f"must be in [0, 1], got {self.eta!r}")
         if any(not 0 < s <= 1 for s in self.rank_levels):
             raise InvalidInputError("rank_levels", f"must be in (0, 1], got {self.rank_levels!r}")
-        if any(not 0 < s <= 1 for s in self.refine):
-            raise InvalidInputError("refine", f"must be in (0, 1], got {self.refine!r}")
 
 
 def select_slots(memory: SceneMemory, slots: torch.Tensor) -> SceneMemory:
@@ -90,20 +86,11 @@ def sample_candidates(
         return model.denoise(compact, T, s[..., 0])
 
     T_real = sample(denoiser, (B, N, len(slots)), schedule, cfg.steps, cfg.eta, generator)
-    for level in cfg.refine:
-        T_real = refine_step(denoiser, T_real, level, schedule)
     score = ranking_score(model, compact, T_real, schedule, cfg.rank_levels, generator)
     T = torch.eye(4).expand(B, N, L, 4, 4).clone()
     T[:, :, slots] = T_real
     padded = ~memory.pose_valid[:, None, :, None, None]  # slots real in another scene of the batch
     return torch.where(padded, torch.eye(4), T), score
-
-
-def refine_step(denoiser: Any, T: torch.Tensor, level: float, schedule: NoiseSchedule) -> torch.Tensor:
-    """One step onto the data: the clean sample ``T (..., 4, 4)`` read as if it were noisy at
-    ``level`` and moved by the network's denoising vector there, without fresh noise."""
-    s = torch.full(T.shape[:-2], float(level))
-    return apply_tangent(T, denormalise(denoiser(T, s), s, schedule))
 
 
 def ranking_score(
