@@ -210,11 +210,12 @@ def test_configs_in_the_repository_load(name: str) -> None:
     cfg = load_run_config(Path(__file__).parents[2] / "configs" / name)  # validates every section
     # what docs/policy.md says of them
     assert cfg.policy.pose_fourier == name.startswith("finetune")
-    later = ("finetune_keypoint.json", "finetune_rotation.json", "finetune_relative.json", "finetune_canonical.json")
+    canonical = ("finetune_canonical.json", "finetune_grasp.json")
+    later = ("finetune_keypoint.json", "finetune_rotation.json", "finetune_relative.json", *canonical)
     assert (cfg.train.affordance_weight > 1) == (name in later)
     assert {"finetune_rotation.json": 0.5, "finetune_relative.json": 0.25}.get(name, 1.0) == cfg.policy.rotation_power
     assert cfg.policy.relative_attention == (name == "finetune_relative.json")
-    assert cfg.policy.canonical_yaw == (name == "finetune_canonical.json")
+    assert cfg.policy.canonical_yaw == (name in canonical)
 
 
 def test_denoising_report_of_a_run(
