@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -108,9 +109,11 @@ def test_a_long_free_move_ends_on_its_target_before_the_next_segment() -> None:
     assert np.max(np.abs(q - q1)) < SETTLE_TOL
 
 
-def test_a_grasp_that_closes_on_air_is_found_empty_after_the_lift() -> None:
+def plan_grasping_air() -> tuple[TaskScene, ArmScene, IKSolver, Any]:
+    """Mug scene 0 and a plan of the expert's chains with every grasp 8 cm higher: the fingers
+    close above the mug."""
     up = np.eye(4)
-    up[2, 3] = 0.08  # every grasp 8 cm higher: the fingers close above the mug
+    up[2, 3] = 0.08
     chains = [
         ActionChain((Stage.gripper(c.stages[0].task, up @ c.stages[0].T_action_seq), *c.stages[1:]))
         for c in ground_truth(sample_scene("mug_on_rack", 0))[:4]
@@ -118,6 +121,11 @@ def test_a_grasp_that_closes_on_air_is_found_empty_after_the_lift() -> None:
     scene, arm, ik = arm_scene("mug_on_rack", 0)
     plan = select_plan(arm, ik, chains, arm.current_joints()).plan
     assert plan is not None
+    return scene, arm, ik, plan
+
+
+def test_a_grasp_that_closes_on_air_is_found_empty_after_the_lift() -> None:
+    scene, arm, ik, plan = plan_grasping_air()
     executor = ArmExecutor(arm, ik, on_grip=scene.info.get("on_grip"))
     executor.execute(plan)
     assert [(h.stage, h.name, h.when, h.held) for h in executor.holds] == [
@@ -134,15 +142,7 @@ def test_a_grasp_that_closed_on_air_is_tried_again_from_a_new_look() -> None:
     policy, plans from there and grasps again: this time the fingers stop on the mug."""
     from comok.execution.episode import EpisodeResult, _first_lift, _grasp_until_held, hand_empty
 
-    up = np.eye(4)
-    up[2, 3] = 0.08
-    chains = [
-        ActionChain((Stage.gripper(c.stages[0].task, up @ c.stages[0].T_action_seq), *c.stages[1:]))
-        for c in ground_truth(sample_scene("mug_on_rack", 0))[:4]
-    ]
-    scene, arm, ik = arm_scene("mug_on_rack", 0)
-    plan = select_plan(arm, ik, chains, arm.current_joints()).plan
-    assert plan is not None
+    scene, arm, ik, plan = plan_grasping_air()
     lift = _first_lift(plan)
     assert lift is not None and plan.segments[lift - 1].kind == "close"
     executor = ArmExecutor(arm, ik, on_grip=scene.info.get("on_grip"))

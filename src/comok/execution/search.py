@@ -103,14 +103,13 @@ def search_contact(executor: Any, plan: Any, index: int, cfg: SearchConfig) -> S
     T_end = np.asarray(frames[-1], np.float64)
     if len(frames) > 1:
         T_prev = np.asarray(frames[-2], np.float64)
-    else:
+        move = T_end[:3, 3] - T_prev[:3, 3]
+    else:  # the move came from the lead-in: back off ``back`` up it
+        move = T_end[:3, 3] - executor.arm.tcp_pose(segment.path[0])[:3, 3]
         T_prev = T_end.copy()
-        T_prev[:3, 3] = executor.arm.tcp_pose(segment.path[0])[:3, 3]
-    move = T_end[:3, 3] - T_prev[:3, 3]
+        T_prev[:3, 3] -= cfg.back * move / max(float(np.linalg.norm(move)), 1e-12)
     if float(np.linalg.norm(move)) < 1e-6:
         return SearchRecord(segment.stage + plan.first_stage, short, 0, None)
-    if len(frames) == 1:  # back off ``back`` up the move only
-        T_prev[:3, 3] = T_end[:3, 3] - cfg.back * move / np.linalg.norm(move)
     ex, ey = search_axes(np.asarray(plan.chain.stages[segment.stage].T_action_seq[-1]), move)
     tries = 0
     for dx, dy in cfg.offsets:
