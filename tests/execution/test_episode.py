@@ -188,7 +188,8 @@ def test_comok_run_writes_record_and_video(tmp_path: Path, capsys: pytest.Captur
     out = capsys.readouterr().out
     assert rc == 0, out
     assert "mug_on_rack" in out and "perception" in out and "execution" in out
-    assert json.loads(record.read_text())["success"] is True
+    saved = json.loads(record.read_text())
+    assert saved["success"] is True and saved["searches"] == [] and saved["regrasps"] == 0  # nothing stopped short
     assert video.read_bytes()[:6] in (b"GIF89a", b"GIF87a")
 
 
