@@ -141,6 +141,7 @@ def test_a_grasp_that_closed_on_air_is_tried_again_from_a_new_look() -> None:
     needed), so the arm goes back to where it first looked, looks again, samples with the shipped
     policy, plans from there and grasps again: this time the fingers stop on the mug."""
     from comok.execution.episode import EpisodeResult, _first_lift, _grasp_until_held, hand_empty
+    from comok.policy.checkpoint import load_default_policy
 
     scene, arm, ik, plan = plan_grasping_air()
     lift = _first_lift(plan)
@@ -148,7 +149,8 @@ def test_a_grasp_that_closed_on_air_is_tried_again_from_a_new_look() -> None:
     executor = ArmExecutor(arm, ik, on_grip=scene.info.get("on_grip"))
     result = EpisodeResult("mug_on_rack", 0, "no_path", "", dict.fromkeys(TIMING_KEYS, 0.0))
     cfg = EpisodeConfig(regrasps=1)
-    new_plan, first, observed = _grasp_until_held(scene, executor, plan, None, cfg, None, None, result)
+    policy = load_default_policy()
+    new_plan, first, observed = _grasp_until_held(scene, executor, plan, None, cfg, policy, None, result)
     assert result.regrasps == 1 and new_plan is not plan and observed is not None
     assert not hand_empty(executor) and first == _first_lift(new_plan) + 1
     assert result.timings["sampling"] > 0 and result.timings["planning"] > 0

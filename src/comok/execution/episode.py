@@ -444,16 +444,14 @@ def execute_closed_loop(
 def _policy_candidates(
     scene: Any, sentence: str, cfg: EpisodeConfig, policy: Any, timings: dict[str, float], start: float
 ) -> tuple[list[ActionChain], Any, list[str | None], Any]:
-    """The policy's candidates, the observed cloud, the plan's o_env per stage and, with grounded
-    regions, the cloud labelled with them for the checks (None otherwise)."""
+    """The candidates of ``policy`` (a loaded policy), the observed cloud, the plan's o_env per
+    stage and, with grounded regions, the cloud labelled with them for the checks (None otherwise)."""
     from comok.planning.task_planner import SentencePlanner
-    from comok.policy.checkpoint import load_default_policy
     from comok.policy.grounding_train import default_grounder
     from comok.policy.predict import predict_cloud
     from comok.policy.sampler import SamplerConfig
     from comok.worlds.world import default_cameras
 
-    policy = policy or load_default_policy()
     cloud = scene.world.observe(default_cameras())
     grounder = None
     if cfg.regions == "grounding":

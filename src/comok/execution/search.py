@@ -23,6 +23,7 @@ whether or not it reached.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from typing import Any
 
@@ -63,7 +64,7 @@ class SearchConfig:
 @dataclass(frozen=True)
 class SearchRecord:
     """One search: the stage (0-based, of the whole chain), how far [m] the first move stopped
-    short, the offsets tried, and the offset that reached (None: none did)."""
+    short, how many offsets were tried, and the offset that reached (None: none did)."""
 
     stage: int
     shortfall: float
@@ -71,7 +72,7 @@ class SearchRecord:
     reached: tuple[float, float] | None
 
     def to_dict(self) -> dict[str, Any]:
-        return {"stage": self.stage, "shortfall": self.shortfall, "tries": self.tries, "reached": self.reached}
+        return dataclasses.asdict(self)
 
 
 def shortfall(executor: Any) -> float:
@@ -99,6 +100,7 @@ def search_contact(executor: Any, plan: Any, index: int, cfg: SearchConfig) -> S
     if short <= cfg.stall:
         return None
     segment = plan.segments[index]
+    stage = segment.stage + plan.first_stage
     frames = plan.chain.ee_targets()[segment.stage]  # T_w_tcp per frame of the stage
     T_end = np.asarray(frames[-1], np.float64)
     if len(frames) > 1:
@@ -109,7 +111,7 @@ def search_contact(executor: Any, plan: Any, index: int, cfg: SearchConfig) -> S
         T_prev = T_end.copy()
         T_prev[:3, 3] -= cfg.back * move / max(float(np.linalg.norm(move)), 1e-12)
     if float(np.linalg.norm(move)) < 1e-6:
-        return SearchRecord(segment.stage + plan.first_stage, short, 0, None)
+        return SearchRecord(stage, short, 0, None)
     ex, ey = search_axes(np.asarray(plan.chain.stages[segment.stage].T_action_seq[-1]), move)
     tries = 0
     for dx, dy in cfg.offsets:
@@ -130,5 +132,5 @@ def search_contact(executor: Any, plan: Any, index: int, cfg: SearchConfig) -> S
         tries += 1
         executor.follow(again, executor.config.cartesian_velocity)
         if shortfall(executor) <= cfg.stall:
-            return SearchRecord(segment.stage + plan.first_stage, short, tries, (dx, dy))
-    return SearchRecord(segment.stage + plan.first_stage, short, tries, None)
+            return SearchRecord(stage, short, tries, (dx, dy))
+    return SearchRecord(stage, short, tries, None)
