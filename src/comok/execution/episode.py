@@ -320,7 +320,7 @@ def _look_again(
 ) -> tuple[tuple[Any, int | None], Any] | None:  # fmt: skip
     """The arm back where ``plan`` started (out of the cameras' way), a new observation, the
     policy's candidates and a plan from there: ``((plan, index), observed)``, or None when any
-    step fails (``result`` keeps the first selection's candidates then)."""
+    step fails (``result`` keeps the first selection's candidates and failures then)."""
     from comok.planning.motion import plan_free
 
     start = time.perf_counter()
@@ -340,10 +340,10 @@ def _look_again(
         )
     except ComokError:
         return None
-    first = result.candidates
+    first = result.candidates, result.failures
     selection, seen = _select(executor.arm, executor.ik, chains, cloud, env, labelled, executor.q_cmd, cfg, result)
     if selection.plan is None:
-        result.candidates = first
+        result.candidates, result.failures = first
         return None
     return (selection.plan, selection.index), seen
 
