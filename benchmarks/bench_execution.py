@@ -3,7 +3,7 @@ task, each the full loop with the arm (:func:`comok.execution.episode.run_episod
 
 Run: ``.venv/bin/python benchmarks/bench_execution.py [--episodes 50] [--source policy|expert]
 [--tasks ...] [--model DIR] [--eta E] [--enough K] [--no-grasp-check]
-[--no-place-check] [--no-env-check] [--closed-loop] [--no-search] [--regrasps N]
+[--no-place-check] [--no-env-check] [--closed-loop] [--no-search] [--no-refine] [--regrasps N]
 [--regions labels|grounding]``.
 
 Per task: success rate, the failure taxonomy (no candidate planned: ``unreachable`` /
@@ -38,6 +38,7 @@ from tqdm import tqdm
 from comok.execution.episode import OUTCOMES, REGION_SOURCES, TIMING_KEYS, EpisodeConfig, run_episode
 from comok.execution.search import SearchConfig
 from comok.fileio import atomic_write_text
+from comok.planning.refine import RefineConfig
 from comok.tasks import TASK_NAMES
 
 RESULTS = Path(__file__).parent / "results"
@@ -167,6 +168,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--no-env-check", action="store_true", help="do not demote candidates moving through their o_env")
     ap.add_argument("--closed-loop", action="store_true", help="look again at a held object before its stage")
     ap.add_argument("--no-search", action="store_true", help="release where a contact move stopped short")
+    ap.add_argument("--no-refine", action="store_true", help="plan the policy's candidates unrefined by the cloud")
     ap.add_argument("--regrasps", type=int, default=EpisodeConfig.regrasps, help="new looks after an empty grasp")
     ap.add_argument(
         "--regions", choices=REGION_SOURCES, default="labels", help="stage regions from labels or grounding"
@@ -188,6 +190,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         closed_loop=args.closed_loop,
         search=None if args.no_search else SearchConfig(),
         regrasps=args.regrasps,
+        refine=None if args.no_refine else RefineConfig(),
     )
     policy = None
     if args.source == "policy":

@@ -69,10 +69,11 @@ def evaluate_one(tmp_path: Path, task: str) -> dict[str, Any]:
 
 @pytest.mark.slow
 def test_dense_task_valid_ratios_in_both_orders(tmp_path: Path) -> None:
-    """One held-out grasp scene: both valid ratios are reported."""
+    """One held-out grasp scene: the valid ratios of the network's, the refined and the checked
+    candidates are reported."""
     task = evaluate_one(tmp_path, "grasp")
     assert task["checked"] == 3
-    for key in ("valid_ratio", "valid_ratio_checked", "top1_success", "top1_success_checked"):
+    for key in ("valid_ratio", "valid_ratio_refined", "valid_ratio_checked", "top1_success", "top1_success_checked"):
         assert task[key] in (0.0, 1 / 3, 2 / 3, 1.0), (key, task[key])
     assert "valid, checked order" in (tmp_path / "eval" / "actions.md").read_text()
 
@@ -101,10 +102,12 @@ def test_placement_valid_ratio_by_the_three_criteria(tmp_path: Path) -> None:
     record = SimpleNamespace(task=scene.task, seed=scene.seed, split=scene.split)
     ok = placement_criteria_met(record, truth + [stable_placement.perturb(c, rng) for c in truth])  # type: ignore[arg-type]
     assert ok == [True] * len(truth) + [False] * len(truth)
-    entry = {"scenes": 1, "candidates": 8, "valid_ratio_criteria": 0.5, "judged": 8, "valid_ratio": 1 / 3}
+    entry = {"scenes": 1, "candidates": 8, "valid_ratio_criteria": 0.5, "judged": 8, "valid_ratio": 1 / 3,
+             "valid_ratio_criteria_refined": 0.75, "valid_ratio_refined": 2 / 3}  # fmt: skip
     report = {"checkpoint": "m", "step": 1, "split": "heldout", "seed": 0, "config": {}, "commit": "abc",
               "tasks": {"stable_placement": entry}}  # fmt: skip
     write_report(tmp_path, report, {})
     header, _, row = (tmp_path / "actions.md").read_text().splitlines()[4:7]
     cells = dict(zip(header.split("|"), row.split("|"), strict=True))
     assert cells[" valid, three criteria "].strip() == "50%" and cells[" valid ratio "].strip() == "33%"
+    assert cells[" three criteria, refined "].strip() == "75%" and cells[" valid, refined "].strip() == "67%"

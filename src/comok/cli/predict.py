@@ -1,6 +1,7 @@
 """``comok predict``: task sentence + a user's point cloud -> candidate chains (chain JSON) for a
 robot's own planner. Runs the task planner, the region masks (from the cloud's labels) and the policy,
-then orders the candidates by the point-cloud grasp check (:mod:`comok.planning.grasp_check`),
+refines each candidate's grasps and placements on the cloud (:mod:`comok.planning.refine`), then
+orders the candidates by the point-cloud grasp check (:mod:`comok.planning.grasp_check`),
 moves those whose held object passes through its ``o_env`` behind (:mod:`comok.planning.env_check`)
 and those whose release puts the object into another object behind the rest
 (:mod:`comok.planning.place_check`; both read the cloud's labels, or the grounded regions). The
@@ -26,6 +27,7 @@ def register(sub: Any) -> None:
     p.add_argument("--candidates", type=int, default=32)
     p.add_argument("--steps", type=int, default=8, help="sampler steps (default 8)")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--no-refine", action="store_true", help="write the policy's candidates unrefined by the cloud")
     p.add_argument("--no-grasp-check", action="store_true", help="keep the policy's order (no point-cloud grasp check)")
     p.add_argument("--no-place-check", action="store_true", help="do not demote candidates with a blocked release")
     p.add_argument("--no-env-check", action="store_true", help="do not demote candidates moving through their o_env")
@@ -35,6 +37,7 @@ def register(sub: Any) -> None:
 def run(args: argparse.Namespace) -> int:
     from comok.action import CandidateSet, save_chains
     from comok.planning.ordering import order_candidates
+    from comok.planning.refine import refine_candidates
     from comok.planning.task_planner import SentencePlanner
     from comok.policy.checkpoint import load_default_policy, load_policy
     from comok.policy.grounding_train import default_grounder
@@ -52,7 +55,9 @@ def run(args: argparse.Namespace) -> int:
     regions: list[Any] = []
     chains = predict_cloud(policy, cloud, plan, sampler, args.seed, grounder, regions)
     env = [stage.env for stage in plan.stages]
-    labelled = regions[0] if regions else None  # the grounded regions, for the env and release checks
+    labelled = regions[0] if regions else None  # the grounded regions, for the placements and the checks
+    if not args.no_refine:
+        chains = refine_candidates(chains, cloud, env, labelled=labelled)
     ordered = order_candidates(
         chains, cloud, env, not args.no_grasp_check, not args.no_place_check, not args.no_env_check, labelled
     )

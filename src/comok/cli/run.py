@@ -23,6 +23,8 @@ def register(sub: Any) -> None:
                    help="look again at a held object before its stage, re-target the stage")  # fmt: skip
     p.add_argument("--no-search", action="store_true",
                    help="release where a held stage's last move stopped short (no back-off and retry)")  # fmt: skip
+    p.add_argument("--no-refine", action="store_true",
+                   help="plan the policy's candidates unrefined by the observed cloud")  # fmt: skip
     p.add_argument("--render", metavar="VIDEO", help="write the execution as a .gif or .mp4")
     p.add_argument("--json", metavar="FILE", help="write the episode record as JSON")
     p.set_defaults(run=run)
@@ -32,6 +34,7 @@ def run(args: argparse.Namespace) -> int:
     from comok.execution.episode import EpisodeConfig, run_episode
     from comok.execution.search import SearchConfig
     from comok.fileio import atomic_write_text
+    from comok.planning.refine import RefineConfig
     from comok.planning.task_planner import SentencePlanner
     from comok.policy.checkpoint import load_default_policy, load_policy
     from comok.worlds.recording import check_video_path
@@ -47,6 +50,7 @@ def run(args: argparse.Namespace) -> int:
         steps=args.steps,
         closed_loop=args.closed_loop,
         search=None if args.no_search else SearchConfig(),
+        refine=None if args.no_refine else RefineConfig(),
     )
     policy = None
     if args.source == "policy":

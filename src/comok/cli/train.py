@@ -50,6 +50,9 @@ def register(sub: Any) -> None:
         action="store_true",
         help="skip the valid ratio and top-1 success in checked order (the order `comok predict` writes)",
     )
+    a.add_argument(
+        "--no-refine", action="store_true", help="skip the valid ratios of the candidates refined on the cloud"
+    )
     a.add_argument("--out", metavar="DIR", help="report folder (default RUN/eval-<split>)")
     a.add_argument("--no-progress", action="store_true")
     a.set_defaults(run=run_eval)
@@ -123,6 +126,7 @@ def run_eval(args: argparse.Namespace) -> int:
         seed=args.seed,
         execute_sparse=not args.no_execute,
         grasp_check=not args.no_grasp_check,
+        refine=not args.no_refine,
     )
     out = Path(args.out) if args.out else Path(args.checkpoint) / f"eval-{args.split}"
     report = evaluate_actions(policy, args.data, out, cfg, args.split, args.tasks, progress=not args.no_progress)

@@ -39,6 +39,7 @@ from comok.errors import MOTION_FAILURES, ComokError, InvalidInputError, MotionE
 from comok.execution.closed_loop import Tracking, TrackingConfig
 from comok.execution.search import SearchConfig, SearchRecord
 from comok.planning.motion import MotionConfig
+from comok.planning.refine import RefineConfig
 
 SOURCES = ("policy", "expert")
 REGION_SOURCES = ("labels", "grounding")
@@ -83,6 +84,8 @@ class EpisodeConfig:
             the task anew from there, at most this many times (policy source; 0: never).
         search: When a held stage's last move (insert, hang, place) stops short of its target,
             back off and try again a little to the side (:mod:`comok.execution.search`); None: off.
+        refine: Refine the policy's grasps and placements on the observed cloud before they are
+            ordered (:mod:`comok.planning.refine`; its time counts as planning); None: off.
     """
 
     split: str = "heldout"
@@ -101,6 +104,7 @@ class EpisodeConfig:
     tracking: TrackingConfig = field(default_factory=TrackingConfig)
     search: SearchConfig | None = field(default_factory=SearchConfig)
     regrasps: int = 1
+    refine: RefineConfig | None = field(default_factory=RefineConfig)
 
     def __post_init__(self) -> None:
         if self.split not in ("train", "heldout"):
@@ -262,18 +266,21 @@ def _select(
     cfg: EpisodeConfig,
     result: EpisodeResult,
 ) -> tuple[Any, Any]:
-    """Order ``chains`` by the cloud checks and select a plan from ``q_start``; the planning time
-    (IK apart) is added to ``result.timings``, the ordered candidates and failures are recorded,
-    and without a feasible plan ``result`` gets the failure. Returns the selection and the cloud
-    without the robot's points (None for expert chains)."""
+    """Refine ``chains`` on the cloud, order them by the cloud checks and select a plan from
+    ``q_start``; the planning time (IK apart) is added to ``result.timings``, the ordered
+    candidates and failures are recorded, and without a feasible plan ``result`` gets the failure.
+    Returns the selection and the cloud without the robot's points (None for expert chains)."""
     from comok.planning.chain_motion import select_plan
     from comok.planning.ordering import order_candidates
+    from comok.planning.refine import refine_candidates
 
     t = time.perf_counter()
     ik_before = ik.seconds
     observed = cloud.without_robot() if cloud is not None else None
     tiers = None
     if observed is not None:
+        if cfg.refine is not None:
+            chains = refine_candidates(chains, observed, env, cfg.refine, labelled)
         ordered = order_candidates(chains, observed, env, cfg.grasp_check, cfg.place_check, cfg.env_check, labelled)
         chains, tiers = ordered.chains, ordered.tiers
     result.candidates = chains

@@ -12,19 +12,21 @@ Per task, for each evaluated scene the policy samples ``num_candidates`` chains:
 - dense tasks (grasp, stable placement): the ratio of valid candidates, valid meaning the chain
   executed in the task world passes its physics success check (grasp: lift and shake; placement:
   on the table within 1 cm, upright within 15 degrees, touching no obstacle, released, moved). The
-  top-ranked candidate and the next ``check - 1`` in rank order are executed. With
+  top-ranked candidate and the next ``check - 1`` in rank order are executed: as the network
+  gives them (``valid_ratio``) and, with ``refine``, refined on the observed cloud
+  (:mod:`comok.planning.refine`, the robot's own points left out; ``valid_ratio_refined``). With
   ``grasp_check`` the table also gives the valid ratio of the first ``check`` candidates in the
-  order ``comok predict`` writes them and episodes plan them
-  (:func:`comok.planning.ordering.order_candidates` on the observed cloud, the robot's own points
-  left out: by the clearance of their grasps, held objects moved through their ``o_env`` behind,
-  then releases into another object last).
+  order ``comok predict`` writes them and episodes plan them (refined when ``refine`` is set, then
+  :func:`comok.planning.ordering.order_candidates`: by the clearance of their grasps, held objects
+  moved through their ``o_env`` behind, then releases into another object last).
 - stable placement also gets the paper's own measure over *every* candidate, without physics: the
   three criteria (placement point within 1 cm of the table, upright within 15 degrees, no obstacle
   penetrated) on the object moved by the candidate's object motion
-  (:func:`comok.worlds.tasks.stable_placement.placement_criteria`). It does not judge the grasp
-  stage, which the executed ratio does.
+  (:func:`comok.worlds.tasks.stable_placement.placement_criteria`), of the network's candidates
+  and of the refined ones. It does not judge the grasp stage, which the executed ratio does.
 - mug on rack / cable insertion / pour also get the executed success of the top-ranked candidate
-  when ``execute_sparse`` is set, and with ``grasp_check`` that of the first in checked order.
+  when ``execute_sparse`` is set, and with ``grasp_check`` that of the first in checked order
+  (refined first when ``refine`` is set).
 
 Writes ``actions.md`` (table, seed, split, commit, checkpoint), ``actions.json`` (every figure and
 per-candidate errors), ``errors.png`` (histograms) and ``candidates_<task>.png`` (the top
@@ -52,6 +54,7 @@ from comok.errors import InvalidInputError
 from comok.fileio import atomic_write_text
 from comok.geometry.numpy_api import inverse
 from comok.planning.ordering import order_candidates
+from comok.planning.refine import refine_candidates
 from comok.policy.checkpoint import LoadedPolicy
 from comok.policy.predict import predict_batch
 from comok.policy.sampler import SamplerConfig
@@ -70,7 +73,8 @@ class EvalConfig:
     (dense tasks); steps: sampler steps; eta: the sampler's fresh-noise share; seed;
     execute_sparse: also execute the top candidate of the sparse tasks and pour; grasp_check: also
     the valid ratio and top-1 success in checked order
-    (:func:`~comok.planning.ordering.order_candidates`)."""
+    (:func:`~comok.planning.ordering.order_candidates`); refine: also the valid ratios of the
+    candidates refined on the cloud (:mod:`comok.planning.refine`), which the checked order then uses."""
 
     scenes: int = 20
     candidates: int = 32
@@ -80,6 +84,7 @@ class EvalConfig:
     seed: int = 0
     execute_sparse: bool = True
     grasp_check: bool = True
+    refine: bool = True
 
     def __post_init__(self) -> None:
         for key in ("scenes", "candidates", "check", "steps"):
@@ -221,9 +226,8 @@ def evaluate_task(
     from tqdm import tqdm
 
     errors: dict[str, list[float]] = {}
-    valid, checked, top_ok, executed = 0, 0, 0, 0
-    valid_gc, top_gc = 0, 0
-    criteria, judged = 0, 0
+    counted = ("valid", "checked", "top", "executed", "refined", "valid_gc", "top_gc", "criteria", "criteria_refined")
+    n = dict.fromkeys((*counted, "judged"), 0)
     for k, i in enumerate(tqdm(indices, desc=f"eval {task}", disable=not progress)):
         record = dataset.record(i)
         batch = collate([dataset[i]])
@@ -234,39 +238,47 @@ def evaluate_task(
         if task in SPARSE:
             for key, v in closest_errors(chains, record.chains).items():
                 errors.setdefault(key, []).extend(v.tolist())
-        outcome: dict[int, bool] = {}  # id(chain) -> valid, so a chain in both orders runs once
+        cloud = observed_cloud(record)
+        refined = refine_candidates(chains, cloud, record.stage_env) if cfg.refine else chains
+        outcome: dict[int, bool] = {}  # id(chain) -> valid, so a chain in several orders runs once
         if task == PLACEMENT:
             ok = placement_criteria_met(record, chains)
-            criteria, judged = criteria + sum(ok), judged + len(ok)
+            n["criteria"], n["judged"] = n["criteria"] + sum(ok), n["judged"] + len(ok)
+            n["criteria_refined"] += sum(placement_criteria_met(record, refined)) if cfg.refine else 0
+        ordered = order_candidates(refined, cloud, record.stage_env).chains if cfg.grasp_check else []
         if task in DENSE:
             ok = [executed_once(outcome, record, c) for c in chains[: cfg.check]]  # the top in rank order
-            valid, checked, top_ok = valid + sum(ok), checked + len(ok), top_ok + int(ok[0])
-            executed += 1
+            n["valid"], n["checked"], n["top"] = n["valid"] + sum(ok), n["checked"] + len(ok), n["top"] + int(ok[0])
+            n["executed"] += 1
+            if cfg.refine:
+                n["refined"] += sum(executed_once(outcome, record, c) for c in refined[: cfg.check])
             if cfg.grasp_check:
-                ordered = order_candidates(chains, observed_cloud(record), record.stage_env).chains
                 ok = [executed_once(outcome, record, c) for c in ordered[: cfg.check]]
-                valid_gc, top_gc = valid_gc + sum(ok), top_gc + int(ok[0])
+                n["valid_gc"], n["top_gc"] = n["valid_gc"] + sum(ok), n["top_gc"] + int(ok[0])
         elif cfg.execute_sparse:
-            top_ok, executed = top_ok + int(executed_once(outcome, record, chains[0])), executed + 1
+            n["top"], n["executed"] = n["top"] + int(executed_once(outcome, record, chains[0])), n["executed"] + 1
             if cfg.grasp_check:
-                first = order_candidates(chains, observed_cloud(record), record.stage_env).chains[0]
-                top_gc += int(executed_once(outcome, record, first))
+                n["top_gc"] += int(executed_once(outcome, record, ordered[0]))
     result: dict[str, Any] = {"scenes": len(indices), "candidates": cfg.candidates}
     for key, values in errors.items():
         result[key] = summary(np.asarray(values))
     result["raw"] = dict(errors)
     if task in DENSE:
-        result["valid_ratio"] = valid / max(checked, 1)
-        result["checked"] = checked
+        result["valid_ratio"] = n["valid"] / max(n["checked"], 1)
+        result["checked"] = n["checked"]
+        if cfg.refine:
+            result["valid_ratio_refined"] = n["refined"] / max(n["checked"], 1)
         if cfg.grasp_check:
-            result["valid_ratio_checked"] = valid_gc / max(checked, 1)
-    if judged:
-        result["valid_ratio_criteria"] = criteria / judged
-        result["judged"] = judged
-    if executed:
-        result["top1_success"] = top_ok / executed
+            result["valid_ratio_checked"] = n["valid_gc"] / max(n["checked"], 1)
+    if n["judged"]:
+        result["valid_ratio_criteria"] = n["criteria"] / n["judged"]
+        if cfg.refine:
+            result["valid_ratio_criteria_refined"] = n["criteria_refined"] / n["judged"]
+        result["judged"] = n["judged"]
+    if n["executed"]:
+        result["top1_success"] = n["top"] / n["executed"]
         if cfg.grasp_check:
-            result["top1_success_checked"] = top_gc / executed
+            result["top1_success_checked"] = n["top_gc"] / n["executed"]
     return result
 
 
@@ -291,8 +303,9 @@ def write_report(out: Path, report: dict[str, Any], plots: dict[str, Any]) -> No
         "",
         "| task | scenes | t err median [mm] | t mean | t p90 | rot err median [deg] | rot mean | rot p90 "
         "| realised t median [mm] | realised rot median [deg] | keypoint t median [mm] | keypoint rot median [deg] "
-        "| valid, three criteria | valid ratio | valid, checked order | top-1 success | top-1, checked order |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "| valid, three criteria | three criteria, refined | valid ratio | valid, refined | valid, checked order "
+        "| top-1 success | top-1, checked order |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
 
     def fmt(x: Any, spec: str = ".1f") -> str:
@@ -307,11 +320,12 @@ def write_report(out: Path, report: dict[str, Any], plots: dict[str, Any]) -> No
         kt, kr = r.get("keypoint_t_mm", {}), r.get("keypoint_r_deg", {})
         vr, top, vg = r.get("valid_ratio"), r.get("top1_success"), r.get("valid_ratio_checked")
         top_gc, vc = r.get("top1_success_checked"), r.get("valid_ratio_criteria")
+        vcr, vref = r.get("valid_ratio_criteria_refined"), r.get("valid_ratio_refined")
         lines.append(
             f"| {task} | {r['scenes']} | {fmt(t.get('median'))} | {fmt(t.get('mean'))} | {fmt(t.get('p90'))} "
             f"| {fmt(rot.get('median'))} | {fmt(rot.get('mean'))} | {fmt(rot.get('p90'))} "
             f"| {fmt(rt.get('median'))} | {fmt(rr.get('median'))} | {fmt(kt.get('median'))} | {fmt(kr.get('median'))} "
-            f"| {pct(vc)} | {pct(vr)} | {pct(vg)} "
+            f"| {pct(vc)} | {pct(vcr)} | {pct(vr)} | {pct(vref)} | {pct(vg)} "
             f"| {pct(top)} | {pct(top_gc)} |"
         )
     lines += [
@@ -321,9 +335,12 @@ def write_report(out: Path, report: dict[str, Any], plots: dict[str, Any]) -> No
         "T_affordance against the true ones. Three criteria (placement, every candidate, no physics): the",
         "object moved by the candidate's object motion stands on a stable frame within 1 cm of the table",
         "and 15 deg of upright, penetrating no obstacle. Valid ratio: executed candidates passing the task's physics",
-        "check, the first in the policy's rank order; checked order: the first in the order `comok predict`",
-        "writes them (grasp clearance on the cloud, held objects moved through their o_env behind, releases",
-        "into another object last); top-1: the executed first candidate, in either order. ![errors](errors.png)",
+        "check, the first in the policy's rank order, as the network gives them; refined: the same candidates",
+        "refined on the observed cloud (grasps moved to the nearest clear grasp, placements levelled, set on",
+        "the table and moved off obstacles); checked order: the first in the order `comok predict` writes",
+        "them (refined, then grasp clearance on the cloud, held objects moved through their o_env behind,",
+        "releases into another object last); top-1: the executed first candidate, network or checked order.",
+        "![errors](errors.png)",
         "",
     ]
     atomic_write_text(out / "actions.md", "\n".join(lines))

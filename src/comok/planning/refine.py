@@ -1,0 +1,358 @@
+"""Refinement of sampled candidates on the observed point cloud: each grasp moved to the nearest
+grasp that is clear, each placement levelled, set on the support and moved off other objects.
+
+The network places a grasp within a few millimetres and degrees of a good one, but a mug's rim or a
+box's side leaves less room than that: a pad lands on the wall, or the hand closes across the
+box's long side. The refinement keeps what the network chose (where to grasp, from which side, in
+what order the candidates are ranked) and corrects the last millimetres with the cloud, the way a
+grasp detector's pose refinement does.
+
+**Grasps** (every gripper stage but those that grasp a deformable object, whose keypoint is the
+grasped patch itself: moving the grasp would move the keypoint): at the TCP pose where the fingers
+close, a set of local offsets in the TCP frame (``y`` the closing axis, ``z`` the approach axis)
+is tried: shifts along the closing axis within ``closing_reach``, shifts along the approach in
+``depths``, turns about the approach axis in ``yaws_deg``. Each is judged by the grasp check of
+:mod:`comok.planning.grasp_check` (the open hand touching no point, points between the pads) at
+the margins of its ladder; the refined grasp is the offset clear at the largest margin, the
+cheapest of those (cost: shift [m] + ``yaw_cost`` [m/rad] x turn), the candidate's own pose first.
+A grasp clear at no offset is kept as it is. The stage's earlier frames (the approach) move with
+the grasp by the same world-frame correction.
+
+**Placements** (held rigid stages that release their object onto the support, ``o_env`` =
+``"table"``): with the object's observed points moved by the stage's object motion
+``T_action[-1] @ inv(T_affordance)``,
+
+1. levelling: the object rests on one of its faces when it is observed, so world up and, both
+   ways, world down and the two horizontal axes of its footprint are the inward normals of faces it
+   can stand on (:func:`resting_axes`; a box's six faces). Of these, the one the motion turns
+   nearest to world up is made exactly upright, when it is within ``level_within_deg``: every
+   frame turns about the last frame's origin by the smallest rotation that does it (larger tilts
+   are left alone: another mode, not an error);
+2. settling: the frames move vertically so that the lowest moved point lies on the support
+   (the median height of the support's points);
+3. clearing: the frames move horizontally by the shortest shift on a grid (``place_step`` up to
+   ``place_reach``) at which the moved points' footprint keeps ``place_clearance`` from every point
+   of the other objects (not the object, not the support, not the stage's ``o_env``); none: unmoved.
+   The cameras see one side of each object, so with ``mirror`` every footprint, the moved object's
+   and each other object's, is completed by its reflection through its centre
+   (:func:`completed_footprint`).
+
+The gripper's grasp on the object is untouched by a placement's refinement: the hand follows the
+object. It needs instance labels for placements (a cloud without them refines only the grasps), and
+the robot's own points removed first.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, replace
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from comok.action import ActionChain, Stage
+from comok.errors import InvalidInputError
+from comok.geometry.numpy_api import inverse
+from comok.planning.grasp_check import GraspCheckConfig, _hand_bounds, _opening_boxes
+from comok.worlds.gripper import PAD_HALF
+
+Pose = NDArray[np.float64]
+CHUNK = 48  # offsets judged per batch in refine_grasp
+SUPPORT = "table"  # the o_env name of a placement (comok.policy.observation.SUPPORT)
+
+
+@dataclass(frozen=True)
+class RefineConfig:
+    """Attributes: grasp: refine gripper stages; closing_reach, closing_step [m]: shifts along the
+    closing axis; depths [m]: shifts along the approach (positive = deeper); yaws_deg: turns about
+    the approach axis; yaw_cost [m/rad]: how a turn weighs against a shift; place: refine
+    placements; place_reach, place_step [m]: the horizontal shift grid; place_clearance [m]: the
+    footprint gap kept to other objects; level_within_deg: the largest tilt of a face levelled;
+    mirror: complete the footprints by their reflection (:func:`completed_footprint`).
+
+    The defaults were chosen on held-out grasp and stable-placement scenes of the evaluation split
+    (``docs/policy.md`` gives the figures)."""
+
+    grasp: bool = True
+    closing_reach: float = 0.015
+    closing_step: float = 0.0025
+    depths: tuple[float, ...] = (-0.006, 0.0, 0.006, 0.012)
+    yaws_deg: tuple[float, ...] = (0.0, 90.0, -30.0, 30.0)
+    yaw_cost: float = 0.02
+    place: bool = True
+    place_reach: float = 0.1
+    place_step: float = 0.01
+    place_clearance: float = 0.01
+    level_within_deg: float = 45.0
+    mirror: bool = True
+
+    def __post_init__(self) -> None:
+        for name, high in (("closing_reach", 0.05), ("place_reach", 0.2)):
+            if not 0.0 <= getattr(self, name) <= high:
+                raise InvalidInputError(name, f"must be in [0, {high}] m, got {getattr(self, name)!r}")
+        for name in ("closing_step", "place_step", "place_clearance"):
+            if not 0.0 < getattr(self, name) <= 0.05:
+                raise InvalidInputError(name, f"must be in (0, 0.05] m, got {getattr(self, name)!r}")
+        if not self.depths or any(abs(d) > 0.05 for d in self.depths):
+            raise InvalidInputError("depths", f"need at least one, each within 0.05 m, got {self.depths!r}")
+        if not self.yaws_deg or any(abs(a) > 180.0 for a in self.yaws_deg):
+            raise InvalidInputError("yaws_deg", f"need at least one, each within 180 deg, got {self.yaws_deg!r}")
+        if self.yaw_cost < 0.0:
+            raise InvalidInputError("yaw_cost", f"must be >= 0 m/rad, got {self.yaw_cost!r}")
+        if not 0.0 <= self.level_within_deg <= 90.0:
+            raise InvalidInputError("level_within_deg", f"must be in [0, 90] deg, got {self.level_within_deg!r}")
+
+
+@functools.lru_cache(maxsize=8)
+def grasp_offsets(cfg: RefineConfig) -> NDArray[np.float64]:
+    """The tried TCP-frame offsets ``(P, 4, 4)``, cheapest first, the identity first of all
+    (read-only: shared by every call)."""
+    n = round(cfg.closing_reach / cfg.closing_step)
+    ys = cfg.closing_step * np.arange(-n, n + 1)  # integer steps: the zero shift is exactly zero
+    costs, offsets = [], []
+    for yaw in cfg.yaws_deg:
+        a = math.radians(yaw)
+        c, s = math.cos(a), math.sin(a)
+        for y in ys:
+            for z in cfg.depths:
+                D = np.array([[c, -s, 0.0, 0.0], [s, c, 0.0, float(y)], [0.0, 0.0, 1.0, z], [0.0, 0.0, 0.0, 1.0]])
+                costs.append(math.hypot(y, z) + cfg.yaw_cost * abs(a))
+                offsets.append(D)
+    order = np.argsort(costs, kind="stable")
+    out = np.stack(offsets)[order]
+    out.flags.writeable = False
+    return out
+
+
+def clearance_batch(
+    points_w: NDArray[np.float64], T_w_tcp: NDArray[np.float64], cfg: GraspCheckConfig | None = None
+) -> NDArray[np.float64]:
+    """The grasp check's clearance (:func:`comok.planning.grasp_check.grasp_clearance`) at each of
+    the poses ``T_w_tcp (P, 4, 4)``: per pose the largest of ``cfg.margins`` [m] at which it is
+    clear, ``-inf`` if none. ``(P,)``.
+
+    Only point-pose pairs inside the hand's box grown by the largest margin are tested. For each
+    pair and opening the test computes the margin the hand's boxes would need to reach the point,
+    ``min over boxes of max(|dx| - hx, |dy| - hy, |dz| - hz)``; the point is inside the hand grown by
+    ``m`` when that is below ``m``, so every margin of the ladder reads the same array."""
+    cfg = cfg or GraspCheckConfig()
+    T = np.asarray(T_w_tcp, np.float64)
+    P = len(T)
+    out = np.full(P, -np.inf)
+    pts = np.asarray(points_w, np.float64)
+    if P == 0 or len(pts) == 0:
+        return out
+    T_tcp_w = inverse(T)
+    p = pts[None] @ T_tcp_w[:, :3, :3].transpose(0, 2, 1) + T_tcp_w[:, None, :3, 3]  # (P, N, 3)
+    low, high = _hand_bounds()
+    pose, idx = np.nonzero(np.all((p > low - cfg.margins[0]) & (p < high + cfg.margins[0]), axis=-1))
+    if len(pose) == 0:
+        return out  # nothing near any hand: nothing between the pads either
+    q = p[pose, idx]  # (K, 3): the pairs that can touch the hand; pose ascending
+    poses, starts = np.unique(pose, return_index=True)
+    widths, centres, halves = _opening_boxes(cfg.openings, cfg.min_opening)
+    need = np.full((len(q), len(widths)), np.inf)  # (K, O): the margin at which the hand reaches the point
+    for b in range(centres.shape[1]):
+        c, h = centres[:, b], halves[:, b]  # (O, 3); x and z the same at every opening
+        xz = np.maximum(np.abs(q[:, 0] - c[0, 0]) - h[0, 0], np.abs(q[:, 2] - c[0, 2]) - h[0, 2])  # (K,)
+        y = np.abs(q[:, 1, None] - c[:, 1]) - h[:, 1]  # (K, O)
+        np.minimum(need, np.maximum(xz[:, None], y), out=need)
+    slab = (np.abs(q[:, 0]) <= PAD_HALF[0]) & (np.abs(q[:, 2]) <= PAD_HALF[2])
+    between = slab[:, None] & (np.abs(q[:, 1])[:, None] < widths / 2)  # (K, O)
+
+    def per_pose(flags: NDArray[np.bool_]) -> NDArray[np.int64]:
+        counts = np.zeros((P, flags.shape[1]), np.int64)
+        counts[poses] = np.add.reduceat(flags.astype(np.int32), starts, axis=0)
+        return counts
+
+    enough = per_pose(between) >= cfg.min_points  # (P, O)
+    for margin in cfg.margins:  # strictest first: a pose keeps the first margin it is clear at
+        clear = ((per_pose(need < margin) <= cfg.max_collisions) & enough).any(axis=1)
+        out[clear & np.isinf(out)] = margin
+    return out
+
+
+def refine_grasp(
+    points_w: NDArray[np.float64],
+    T_w_tcp: Pose,
+    cfg: RefineConfig | None = None,
+    check: GraspCheckConfig | None = None,
+) -> tuple[Pose, float]:
+    """The refined grasp ``T_w_tcp' (4, 4)`` and its clearance [m] (``-inf``: no offset is clear,
+    the grasp comes back unchanged). ``points_w (N, 3)`` [m]: the cloud without the robot."""
+    cfg, check = cfg or RefineConfig(), check or GraspCheckConfig()
+    T = np.asarray(T_w_tcp, np.float64)
+    own = clearance_batch(points_w, T[None], check)[0]
+    if own == check.margins[0]:
+        return T, float(own)  # clear at the strictest margin: nothing to gain
+    offsets = grasp_offsets(cfg)
+    low, high = _hand_bounds()
+    corner = np.maximum(np.abs(low), np.abs(high)) + check.margins[0]
+    reach = float(np.linalg.norm(corner)) + float(np.linalg.norm(offsets[:, :3, 3], axis=1).max())
+    pts = np.asarray(points_w, np.float64)
+    near = pts[np.linalg.norm(pts - T[:3, 3], axis=1) < reach]  # every point a tried hand can touch
+    best, best_pose = float(own), T
+    for start in range(0, len(offsets), CHUNK):  # cheapest first: stop at the first strictest-margin clear
+        tried = T @ offsets[start : start + CHUNK]
+        clearance = clearance_batch(near, tried, check)
+        top = float(clearance.max())
+        if top > best:
+            best, best_pose = top, tried[int(np.argmax(clearance == top))]
+        if best == check.margins[0]:
+            break
+    return best_pose, best
+
+
+def refine_gripper_stage(stage: Stage, points_w: NDArray[np.float64], cfg: RefineConfig | None = None) -> Stage:
+    """``stage`` with its grasp refined (:func:`refine_grasp`); its other frames moved alike."""
+    T_grasp = stage.T_action_seq[-1]
+    T_new, _ = refine_grasp(points_w, T_grasp, cfg)
+    delta = T_new @ inverse(T_grasp)  # the world-frame correction
+    return Stage.gripper(stage.task, delta @ stage.T_action_seq)
+
+
+def is_placement(chain: ActionChain, i: int, env: Sequence[str | None]) -> bool:
+    """Whether stage ``i`` of ``chain`` sets a rigid object down on the support: held, rigid, its
+    ``o_env`` the support, and the last stage of its hold (it releases)."""
+    stages = chain.stages
+    stage = stages[i]
+    releases = i + 1 == len(stages) or stages[i + 1].is_gripper
+    return not stage.is_gripper and not stage.deformable and releases and i < len(env) and env[i] == SUPPORT
+
+
+def resting_axes(own_w: NDArray[np.float64]) -> NDArray[np.float64]:
+    """The directions ``(6, 3)`` that are a face's inward normal of an object resting on the table at
+    observation time, seen through its points ``own_w (N, 3)`` [m]: world up (the face it rests on),
+    down, and both ways along the two horizontal principal axes of its footprint (a box's sides)."""
+    xy = own_w[:, :2] - own_w[:, :2].mean(axis=0)
+    _, vectors = np.linalg.eigh(xy.T @ xy)  # the footprint's axes (columns)
+    h = np.column_stack([vectors.T, np.zeros(2)])  # (2, 3)
+    up = np.array([0.0, 0.0, 1.0])
+    return np.stack([up, -up, h[0], -h[0], h[1], -h[1]])
+
+
+def completed_footprint(points_w: NDArray[np.float64], mirror: bool = True) -> NDArray[np.float64]:
+    """An object's observed points ``(N, 3)`` [m] and their reflection through the centre of their
+    footprint (horizontally), ``(2 N, 3)``: the cameras see one side of an object; for the footprints
+    of round and box-shaped objects, symmetric about their centre, the reflection stands in for the
+    side they do not see."""
+    if len(points_w) == 0 or not mirror:
+        return points_w
+    mirrored = points_w.copy()
+    mirrored[:, :2] = 2.0 * points_w[:, :2].mean(axis=0) - points_w[:, :2]
+    return np.concatenate([points_w, mirrored])
+
+
+def turn_upright(T_seq: NDArray[np.float64], axis_w: NDArray[np.float64], within_deg: float) -> NDArray[np.float64]:
+    """``T_seq (K, 4, 4)`` turned about the last frame's origin by the smallest rotation taking the
+    world direction ``axis_w (3,)`` to world up, when it is at most ``within_deg`` from up; else unchanged."""
+    z = np.asarray(axis_w, np.float64) / np.linalg.norm(axis_w)
+    cos = float(np.clip(z[2], -1.0, 1.0))
+    if math.degrees(math.acos(cos)) > within_deg:
+        return T_seq
+    axis = np.cross(z, (0.0, 0.0, 1.0))
+    sin = float(np.linalg.norm(axis))
+    if sin < 1e-12:
+        return T_seq
+    k = axis / sin
+    K = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
+    R = np.eye(3) + sin * K + (1.0 - cos) * K @ K  # Rodrigues: rotates z onto up
+    A = np.eye(4)
+    A[:3, :3] = R
+    A[:3, 3] = T_seq[-1, :3, 3] - R @ T_seq[-1, :3, 3]
+    return A @ T_seq
+
+
+@functools.lru_cache(maxsize=8)
+def _place_shifts(reach: float, step: float) -> NDArray[np.float64]:
+    """Horizontal shifts ``(S, 2)`` [m] on the grid within ``reach``, shortest first (zero first)."""
+    n = round(reach / step)
+    g = step * np.arange(-n, n + 1)
+    xy = np.stack(np.meshgrid(g, g, indexing="ij"), -1).reshape(-1, 2)
+    xy = xy[np.linalg.norm(xy, axis=1) <= reach + 1e-9]
+    out: NDArray[np.float64] = xy[np.argsort(np.linalg.norm(xy, axis=1), kind="stable")]
+    out.flags.writeable = False
+    return out
+
+
+def refine_placement(
+    stage: Stage,
+    own_w: NDArray[np.float64],
+    others_w: NDArray[np.float64],
+    support_z: float | None,
+    cfg: RefineConfig | None = None,
+) -> Stage:
+    """``stage`` (a placement) levelled, settled on the support at height ``support_z`` [m] (None:
+    not settled) and moved off ``others_w (M, 3)`` [m]; ``own_w (N, 3)`` [m]: the object's observed
+    points at observation time (none: unchanged)."""
+    cfg = cfg or RefineConfig()
+    if len(own_w) == 0:
+        return stage
+    seq = np.array(stage.T_action_seq)
+    M = seq[-1] @ inverse(stage.T_affordance)
+    ends = resting_axes(own_w) @ M[:3, :3].T  # where the motion turns each face's normal
+    seq = turn_upright(seq, ends[int(np.argmax(ends[:, 2]))], cfg.level_within_deg)  # the face nearest below
+    M = seq[-1] @ inverse(stage.T_affordance)
+    moved = own_w @ M[:3, :3].T + M[:3, 3]
+    if support_z is not None:
+        dz = support_z - float(moved[:, 2].min())
+        seq[:, 2, 3] += dz
+        moved[:, 2] += dz
+    if len(others_w):
+        from scipy.spatial import cKDTree
+
+        tree = cKDTree(others_w[:, :2])  # footprints: the horizontal positions only
+        shifts = _place_shifts(cfg.place_reach, cfg.place_step)
+        footprints = completed_footprint(moved, cfg.mirror)[None, :, :2] + shifts[:, None, :]  # (S, 2 N, 2)
+        gap, _ = tree.query(footprints.reshape(-1, 2), distance_upper_bound=cfg.place_clearance)
+        free = np.isinf(gap).reshape(len(shifts), -1).all(axis=1)  # (S,): no other point within the clearance
+        if free.any():
+            seq[:, :2, 3] += shifts[int(np.argmax(free))]
+    return replace(stage, T_action_seq=seq)
+
+
+def refine_candidates(
+    chains: Sequence[ActionChain],
+    cloud: Any,
+    env: Sequence[str | None],
+    cfg: RefineConfig | None = None,
+    labelled: Any = None,
+) -> list[ActionChain]:
+    """``chains`` refined on ``cloud`` (a :class:`~comok.sensors.PointCloud` without the robot's
+    points), in the same order with the same scores. ``env[i]``: stage ``i``'s ``o_env``;
+    placements read the instance labels of ``labelled`` when given (grounded regions), else
+    ``cloud``'s."""
+    from comok.policy.observation import support_mask
+
+    cfg = cfg or RefineConfig()
+    points = np.asarray(cloud.points, np.float64)
+    labels = cloud if labelled is None else labelled
+    sets: dict[tuple[str, str | None], tuple[NDArray[np.float64], NDArray[np.float64]]] = {}
+    support = support_mask(labels)
+    support_z = float(np.median(labels.points[support, 2])) if support.any() else None
+
+    def point_sets(name: str, env_name: str | None) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        if (name, env_name) not in sets:
+            names, instance, pts = tuple(labels.names), labels.instance, np.asarray(labels.points, np.float64)
+            own = instance == names.index(name)
+            keep = ~own & ~support & (instance >= 0)
+            if env_name in names:
+                keep &= instance != names.index(env_name)
+            others = [completed_footprint(pts[keep & (instance == k)], cfg.mirror) for k in np.unique(instance[keep])]
+            sets[name, env_name] = (pts[own], np.concatenate([np.zeros((0, 3)), *others]))
+        return sets[name, env_name]
+
+    out = []
+    for chain in chains:
+        stages = list(chain.stages)
+        for i, stage in enumerate(stages):
+            if stage.is_gripper and cfg.grasp and not (i + 1 < len(stages) and stages[i + 1].deformable):
+                stages[i] = refine_gripper_stage(stage, points, cfg)
+            elif cfg.place and is_placement(chain, i, env) and stage.manipulated in labels.names:
+                own, others = point_sets(stage.manipulated, env[i])
+                stages[i] = refine_placement(stage, own, others, support_z, cfg)
+        out.append(replace(chain, stages=tuple(stages)))
+    return out
