@@ -15,7 +15,6 @@ from comok.planning.grasp_check import GraspCheckConfig, check_grasp, grasp_clea
 from comok.planning.refine import (
     RefineConfig,
     clearance_batch,
-    completed_footprint,
     grasp_offsets,
     refine_candidates,
     refine_grasp,
@@ -181,17 +180,6 @@ def test_a_placement_is_settled_levelled_and_moved_off_an_obstacle() -> None:
     assert np.linalg.norm(out.T_action_seq[-1, :2, 3] - (0.3, 0.0)) <= RefineConfig().place_reach + 0.04
     free = refine_placement(_placement((0.0, 0.3), z=0.0), OBJECT, obstacle, 0.0)  # nothing to correct
     np.testing.assert_allclose(free.T_action_seq, _placement((0.0, 0.3), z=0.0).T_action_seq, atol=1e-9)
-
-
-def test_a_footprint_seen_from_one_side_is_completed_by_its_reflection() -> None:
-    seen = _box_surface((0.02, 0.02, 0.04), (0.3, 0.1, 0.04), 600)
-    seen = seen[seen[:, 0] <= 0.3]  # the near half only
-    done = completed_footprint(seen)
-    assert len(done) == 2 * len(seen)
-    np.testing.assert_allclose(done[:, :2].mean(axis=0), seen[:, :2].mean(axis=0), atol=1e-12)
-    np.testing.assert_array_equal(np.sort(done[:, 2]), np.sort(np.concatenate([seen[:, 2]] * 2)))
-    assert done[:, 0].max() > seen[:, 0].max() + 0.005  # it reaches beyond the seen side
-    np.testing.assert_array_equal(completed_footprint(seen, mirror=False), seen)
 
 
 def _cloud() -> PointCloud:

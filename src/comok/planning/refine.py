@@ -33,9 +33,6 @@ the grasp by the same world-frame correction.
 3. clearing: the frames move horizontally by the shortest shift on a grid (``place_step`` up to
    ``place_reach``) at which the moved points' footprint keeps ``place_clearance`` from every point
    of the other objects (not the object, not the support, not the stage's ``o_env``); none: unmoved.
-   The cameras see one side of each object, so with ``mirror`` every footprint, the moved object's
-   and each other object's, is completed by its reflection through its centre
-   (:func:`completed_footprint`).
 
 The gripper's grasp on the object is untouched by a placement's refinement: the hand follows the
 object. It needs instance labels for placements (a cloud without them refines only the grasps), and
@@ -70,8 +67,7 @@ class RefineConfig:
     closing axis; depths [m]: shifts along the approach (positive = deeper); yaws_deg: turns about
     the approach axis; yaw_cost [m/rad]: how a turn weighs against a shift; place: refine
     placements; place_reach, place_step [m]: the horizontal shift grid; place_clearance [m]: the
-    footprint gap kept to other objects; level_within_deg: the largest tilt of a face levelled;
-    mirror: complete the footprints by their reflection (:func:`completed_footprint`).
+    footprint gap kept to other objects; level_within_deg: the largest tilt of a face levelled.
 
     The defaults were chosen on held-out grasp and stable-placement scenes of the evaluation split
     (``docs/policy.md`` gives the figures)."""
@@ -87,7 +83,6 @@ class RefineConfig:
     place_step: float = 0.01
     place_clearance: float = 0.01
     level_within_deg: float = 45.0
-    mirror: bool = True
 
     def __post_init__(self) -> None:
         for name, high in (("closing_reach", 0.05), ("place_reach", 0.2)):
@@ -234,18 +229,6 @@ def resting_axes(own_w: NDArray[np.float64]) -> NDArray[np.float64]:
     return np.stack([up, -up, h[0], -h[0], h[1], -h[1]])
 
 
-def completed_footprint(points_w: NDArray[np.float64], mirror: bool = True) -> NDArray[np.float64]:
-    """An object's observed points ``(N, 3)`` [m] and their reflection through the centre of their
-    footprint (horizontally), ``(2 N, 3)``: the cameras see one side of an object; for the footprints
-    of round and box-shaped objects, symmetric about their centre, the reflection stands in for the
-    side they do not see."""
-    if len(points_w) == 0 or not mirror:
-        return points_w
-    mirrored = points_w.copy()
-    mirrored[:, :2] = 2.0 * points_w[:, :2].mean(axis=0) - points_w[:, :2]
-    return np.concatenate([points_w, mirrored])
-
-
 def turn_upright(T_seq: NDArray[np.float64], axis_w: NDArray[np.float64], within_deg: float) -> NDArray[np.float64]:
     """``T_seq (K, 4, 4)`` turned about the last frame's origin by the smallest rotation taking the
     world direction ``axis_w (3,)`` to world up, when it is at most ``within_deg`` from up; else unchanged."""
@@ -306,7 +289,7 @@ def refine_placement(
 
         tree = cKDTree(others_w[:, :2])  # footprints: the horizontal positions only
         shifts = _place_shifts(cfg.place_reach, cfg.place_step)
-        footprints = completed_footprint(moved, cfg.mirror)[None, :, :2] + shifts[:, None, :]  # (S, 2 N, 2)
+        footprints = moved[None, :, :2] + shifts[:, None, :]  # (S, N, 2)
         gap, _ = tree.query(footprints.reshape(-1, 2), distance_upper_bound=cfg.place_clearance)
         free = np.isinf(gap).reshape(len(shifts), -1).all(axis=1)  # (S,): no other point within the clearance
         if free.any():
@@ -341,8 +324,7 @@ def refine_candidates(
             keep = ~own & ~support & (instance >= 0)
             if env_name in names:
                 keep &= instance != names.index(env_name)
-            others = [completed_footprint(pts[keep & (instance == k)], cfg.mirror) for k in np.unique(instance[keep])]
-            sets[name, env_name] = (pts[own], np.concatenate([np.zeros((0, 3)), *others]))
+            sets[name, env_name] = (pts[own], pts[keep])
         return sets[name, env_name]
 
     out = []
