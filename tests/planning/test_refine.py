@@ -62,6 +62,10 @@ def test_batched_clearance_equals_the_grasp_check() -> None:
     single = [grasp_clearance(SCENE, T) for T in poses]
     assert batched.tolist() == single
     assert len(set(single)) > 2  # the poses span several tiers, clear and not
+    tolerant = GraspCheckConfig(max_collisions=5)  # counted collisions, not only the nearest point
+    assert clearance_batch(SCENE, np.stack(poses), tolerant).tolist() == [
+        grasp_clearance(SCENE, T, tolerant) for T in poses
+    ]
     assert clearance_batch(np.zeros((0, 3)), np.stack(poses)).tolist() == [-math.inf] * 40
 
 

@@ -78,6 +78,7 @@ class RefineConfig:
     depths: tuple[float, ...] = (-0.006, 0.0, 0.006, 0.012)
     yaws_deg: tuple[float, ...] = (0.0, 90.0, -30.0, 30.0)
     yaw_cost: float = 0.02
+    keep_clear: bool = False
     place: bool = True
     place_reach: float = 0.1
     place_step: float = 0.01
@@ -164,8 +165,11 @@ def clearance_batch(
         return counts
 
     enough = per_pose(between) >= cfg.min_points  # (P, O)
+    nearest = np.full((P, len(widths)), np.inf)  # (P, O): with no collision allowed, one minimum per pose
+    nearest[poses] = np.minimum.reduceat(need, starts, axis=0)
     for margin in cfg.margins:  # strictest first: a pose keeps the first margin it is clear at
-        clear = ((per_pose(need < margin) <= cfg.max_collisions) & enough).any(axis=1)
+        free = nearest >= margin if cfg.max_collisions == 0 else per_pose(need < margin) <= cfg.max_collisions
+        clear = (free & enough).any(axis=1)
         out[clear & np.isinf(out)] = margin
     return out
 
@@ -181,8 +185,8 @@ def refine_grasp(
     cfg, check = cfg or RefineConfig(), check or GraspCheckConfig()
     T = np.asarray(T_w_tcp, np.float64)
     own = clearance_batch(points_w, T[None], check)[0]
-    if own == check.margins[0]:
-        return T, float(own)  # clear at the strictest margin: nothing to gain
+    if own == check.margins[0] or (cfg.keep_clear and own > -math.inf):
+        return T, float(own)  # nothing to gain, or clear enough to keep
     offsets = grasp_offsets(cfg)
     low, high = _hand_bounds()
     corner = np.maximum(np.abs(low), np.abs(high)) + check.margins[0]
