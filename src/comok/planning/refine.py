@@ -57,7 +57,7 @@ from comok.planning.grasp_check import GraspCheckConfig, _hand_bounds, _opening_
 from comok.worlds.gripper import PAD_HALF
 
 Pose = NDArray[np.float64]
-CHUNK = 48  # offsets judged per batch in refine_grasp
+CHUNK = 48  # grasp offsets or placement shifts judged per batch, cheapest first
 SUPPORT = "table"  # the o_env name of a placement (comok.policy.observation.SUPPORT)
 
 
@@ -67,7 +67,9 @@ class RefineConfig:
     closing axis; depths [m]: shifts along the approach (positive = deeper); yaws_deg: turns about
     the approach axis; yaw_cost [m/rad]: how a turn weighs against a shift; place: refine
     placements; place_reach, place_step [m]: the horizontal shift grid; place_clearance [m]: the
-    footprint gap kept to other objects; level_within_deg: the largest tilt of a face levelled.
+    footprint gap kept to other objects; level_within_deg: the largest tilt of a face levelled;
+    max_points: a denser cloud is thinned to this many points first, as the policy's input is
+    (:func:`thinned`; a camera's full cloud would make the search slower, not better).
 
     The defaults were chosen on held-out grasp and stable-placement scenes of the evaluation split
     (``docs/policy.md`` gives the figures)."""
@@ -84,6 +86,7 @@ class RefineConfig:
     place_step: float = 0.01
     place_clearance: float = 0.01
     level_within_deg: float = 45.0
+    max_points: int = 4096
 
     def __post_init__(self) -> None:
         for name, high in (("closing_reach", 0.05), ("place_reach", 0.2)):
@@ -98,6 +101,8 @@ class RefineConfig:
             raise InvalidInputError("yaws_deg", f"need at least one, each within 180 deg, got {self.yaws_deg!r}")
         if self.yaw_cost < 0.0:
             raise InvalidInputError("yaw_cost", f"must be >= 0 m/rad, got {self.yaw_cost!r}")
+        if not isinstance(self.max_points, int) or self.max_points < 1:
+            raise InvalidInputError("max_points", f"must be an integer >= 1, got {self.max_points!r}")
         if not 0.0 <= self.level_within_deg <= 90.0:
             raise InvalidInputError("level_within_deg", f"must be in [0, 90] deg, got {self.level_within_deg!r}")
 
@@ -150,11 +155,16 @@ def clearance_batch(
     q = p[pose, idx]  # (K, 3): the pairs that can touch the hand; pose ascending
     poses, starts = np.unique(pose, return_index=True)
     widths, centres, halves = _opening_boxes(cfg.openings, cfg.min_opening)
-    need = np.full((len(q), len(widths)), np.inf)  # (K, O): the margin at which the hand reaches the point
-    for b in range(centres.shape[1]):
+    # The hand is mirror-symmetric about its y = 0 plane (hand_boxes_tcp), so a finger's box is reached
+    # from |y| by its positive-side twin: boxes 1 and 2 (left link and pad) stand for 3 and 4.
+    q32 = q.astype(np.float32)
+    abs_y = np.abs(q32[:, 1])[:, None]  # (K, 1)
+    palm = _box_need(q32, centres[0, 0], halves[0, 0])  # (K,): the palm is the same at every opening
+    need = np.broadcast_to(palm[:, None], (len(q), len(widths))).copy()
+    for b in (1, 2):
         c, h = centres[:, b], halves[:, b]  # (O, 3); x and z the same at every opening
-        xz = np.maximum(np.abs(q[:, 0] - c[0, 0]) - h[0, 0], np.abs(q[:, 2] - c[0, 2]) - h[0, 2])  # (K,)
-        y = np.abs(q[:, 1, None] - c[:, 1]) - h[:, 1]  # (K, O)
+        xz = np.maximum(np.abs(q32[:, 0] - c[0, 0]) - h[0, 0], np.abs(q32[:, 2] - c[0, 2]) - h[0, 2])  # (K,)
+        y = np.abs(abs_y - c[:, 1].astype(np.float32)) - h[:, 1].astype(np.float32)  # (K, O)
         np.minimum(need, np.maximum(xz[:, None], y), out=need)
     slab = (np.abs(q[:, 0]) <= PAD_HALF[0]) & (np.abs(q[:, 2]) <= PAD_HALF[2])
     between = slab[:, None] & (np.abs(q[:, 1])[:, None] < widths / 2)  # (K, O)
@@ -171,6 +181,12 @@ def clearance_batch(
         free = nearest >= margin if cfg.max_collisions == 0 else per_pose(need < margin) <= cfg.max_collisions
         clear = (free & enough).any(axis=1)
         out[clear & np.isinf(out)] = margin
+    return out
+
+
+def _box_need(q: NDArray[np.float32], centre: NDArray[np.float64], half: NDArray[np.float64]) -> NDArray[np.float32]:
+    """Per point of ``q (K, 3)``: the margin a box needs to reach it, ``max(|q - c| - h)``. ``(K,)``"""
+    out: NDArray[np.float32] = (np.abs(q - centre.astype(np.float32)) - half.astype(np.float32)).max(axis=1)
     return out
 
 
@@ -293,12 +309,32 @@ def refine_placement(
 
         tree = cKDTree(others_w[:, :2])  # footprints: the horizontal positions only
         shifts = _place_shifts(cfg.place_reach, cfg.place_step)
-        footprints = moved[None, :, :2] + shifts[:, None, :]  # (S, N, 2)
-        gap, _ = tree.query(footprints.reshape(-1, 2), distance_upper_bound=cfg.place_clearance)
-        free = np.isinf(gap).reshape(len(shifts), -1).all(axis=1)  # (S,): no other point within the clearance
-        if free.any():
-            seq[:, :2, 3] += shifts[int(np.argmax(free))]
+        for start in range(0, len(shifts), CHUNK):  # shortest first: stop at the first chunk with a free shift
+            tried = shifts[start : start + CHUNK]
+            footprints = moved[None, :, :2] + tried[:, None, :]  # (S, N, 2)
+            gap, _ = tree.query(footprints.reshape(-1, 2), distance_upper_bound=cfg.place_clearance)
+            free = np.isinf(gap).reshape(len(tried), -1).all(axis=1)  # no other point within the clearance
+            if free.any():
+                seq[:, :2, 3] += tried[int(np.argmax(free))]
+                break
     return replace(stage, T_action_seq=seq)
+
+
+def thinned(cloud: Any, max_points: int, seed: int = 0) -> Any:
+    """``cloud`` with at most ``max_points`` points: farthest-point sampling that caps the support's
+    share, as the policy's input is resampled (:func:`comok.data.schema.resample_indices`,
+    ``"focus"``); seeded, so the same cloud thins the same way."""
+    if len(cloud) <= max_points:
+        return cloud
+    from comok.data.schema import resample_indices
+    from comok.policy.observation import support_mask
+
+    idx = resample_indices(
+        len(cloud), max_points, np.random.default_rng(seed), "focus", cloud.points, support_mask(cloud)
+    )
+    keep = np.zeros(len(cloud), bool)
+    keep[idx] = True
+    return cloud.select(keep)
 
 
 def refine_candidates(
@@ -309,14 +345,15 @@ def refine_candidates(
     labelled: Any = None,
 ) -> list[ActionChain]:
     """``chains`` refined on ``cloud`` (a :class:`~comok.sensors.PointCloud` without the robot's
-    points), in the same order with the same scores. ``env[i]``: stage ``i``'s ``o_env``;
+    points; thinned to ``cfg.max_points``), in the same order with the same scores. ``env[i]``: stage ``i``'s ``o_env``;
     placements read the instance labels of ``labelled`` when given (grounded regions), else
     ``cloud``'s."""
     from comok.policy.observation import support_mask
 
     cfg = cfg or RefineConfig()
+    cloud = thinned(cloud, cfg.max_points)
     points = np.asarray(cloud.points, np.float64)
-    labels = cloud if labelled is None else labelled
+    labels = cloud if labelled is None else thinned(labelled, cfg.max_points)
     sets: dict[tuple[str, str | None], tuple[NDArray[np.float64], NDArray[np.float64]]] = {}
     support = support_mask(labels)
     support_z = float(np.median(labels.points[support, 2])) if support.any() else None
