@@ -235,6 +235,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             "closed_loop": cfg.closed_loop,
             "search": cfg.search is not None,
             "regrasps": cfg.regrasps,
+            "refine": cfg.refine is not None,
         },
         "machine": f"{platform.machine()}, {platform.processor() or 'cpu'}",
     }

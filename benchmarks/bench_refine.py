@@ -36,9 +36,9 @@ TASKS = ("grasp", "stable_placement")
 
 
 def moved(before: Any, after: Any) -> list[bool]:
-    """Per stage: whether the refinement changed its frames."""
+    """Per stage: whether the refinement moved its frames (by more than a micrometre)."""
     pairs = zip(before.stages, after.stages, strict=True)
-    return [not np.array_equal(a.T_action_seq, b.T_action_seq) for a, b in pairs]
+    return [not np.allclose(a.T_action_seq, b.T_action_seq, rtol=0.0, atol=1e-6) for a, b in pairs]
 
 
 def main() -> None:

@@ -222,9 +222,12 @@ def refine_grasp(
 
 
 def refine_gripper_stage(stage: Stage, points_w: NDArray[np.float64], cfg: RefineConfig | None = None) -> Stage:
-    """``stage`` with its grasp refined (:func:`refine_grasp`); its other frames moved alike."""
+    """``stage`` with its grasp refined (:func:`refine_grasp`); its other frames moved alike (the
+    same stage when the grasp is kept)."""
     T_grasp = stage.T_action_seq[-1]
     T_new, _ = refine_grasp(points_w, T_grasp, cfg)
+    if T_new is T_grasp:
+        return stage  # kept as it is
     delta = T_new @ inverse(T_grasp)  # the world-frame correction
     return Stage.gripper(stage.task, delta @ stage.T_action_seq)
 
