@@ -11,15 +11,17 @@ import pytest
 
 from comok.action import ActionChain, Stage
 from comok.errors import InvalidInputError
-from comok.planning.grasp_check import GraspCheckConfig, check_grasp, grasp_clearance
+from comok.planning.grasp_check import GraspCheckConfig, check_grasp, clearance_batch, grasp_clearance
 from comok.planning.refine import (
+    SUPPORT,
     RefineConfig,
-    clearance_batch,
     grasp_offsets,
     refine_candidates,
     refine_grasp,
+    refine_gripper_stage,
     refine_placement,
     resting_axes,
+    thinned,
     turn_upright,
 )
 from comok.sensors import PointCloud
@@ -54,19 +56,34 @@ SCENE = np.concatenate([WALL, _table()])
 
 
 def test_batched_clearance_equals_the_grasp_check() -> None:
+    rng = np.random.default_rng(1)
     poses = []
-    for _ in range(40):
-        T = _top_down(*RNG.uniform((-0.03, -0.06, 0.01), (0.03, 0.06, 0.08)), closing=str(RNG.choice(["x", "y"])))
+    for k in range(60):
+        T = _top_down(*rng.uniform((-0.03, -0.06, 0.01), (0.03, 0.06, 0.08)), closing="xy"[k % 2])
+        if k % 3 == 0:  # a third of them tilted about a random axis
+            axis = rng.normal(size=3)
+            T[:3, :3] = Stage.gripper("g", T[None]).T_action_seq[0, :3, :3] @ _axis_angle(axis, rng.uniform(0.1, 0.8))
         poses.append(T)
     batched = clearance_batch(SCENE, np.stack(poses))
-    single = [grasp_clearance(SCENE, T) for T in poses]
+    single = [_check_ladder(SCENE, T, GraspCheckConfig()) for T in poses]
     assert batched.tolist() == single
     assert len(set(single)) > 2  # the poses span several tiers, clear and not
     tolerant = GraspCheckConfig(max_collisions=5)  # counted collisions, not only the nearest point
     assert clearance_batch(SCENE, np.stack(poses), tolerant).tolist() == [
-        grasp_clearance(SCENE, T, tolerant) for T in poses
+        _check_ladder(SCENE, T, tolerant) for T in poses
     ]
-    assert clearance_batch(np.zeros((0, 3)), np.stack(poses)).tolist() == [-math.inf] * 40
+    assert clearance_batch(np.zeros((0, 3)), np.stack(poses)).tolist() == [-math.inf] * 60
+
+
+def _axis_angle(axis: np.ndarray, angle: float) -> np.ndarray:
+    k = axis / np.linalg.norm(axis)
+    K = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
+    return np.eye(3) + math.sin(angle) * K + (1.0 - math.cos(angle)) * K @ K
+
+
+def _check_ladder(points: np.ndarray, T: np.ndarray, cfg: GraspCheckConfig) -> float:
+    """The clearance from the single-grasp check, margin by margin (the reference)."""
+    return next((m for m in cfg.margins if check_grasp(points, T, cfg, m).clear), -math.inf)
 
 
 def test_offsets_start_at_the_grasp_itself_and_grow() -> None:
@@ -181,7 +198,7 @@ def test_a_placement_is_settled_levelled_and_moved_off_an_obstacle() -> None:
     np.testing.assert_allclose(M[:3, 2], (0.0, 0.0, 1.0), atol=1e-9)
     gaps = np.linalg.norm(moved[:, None, :2] - obstacle[None, :, :2], axis=-1)
     assert gaps.min() >= RefineConfig().place_clearance
-    assert np.linalg.norm(out.T_action_seq[-1, :2, 3] - (0.3, 0.0)) <= RefineConfig().place_reach + 0.04
+    assert np.linalg.norm(out.T_action_seq[-1, :2, 3] - (0.3, 0.0)) <= RefineConfig().place_reach + 1e-9
     free = refine_placement(_placement((0.0, 0.3), z=0.0), OBJECT, obstacle, 0.0)  # nothing to correct
     np.testing.assert_allclose(free.T_action_seq, _placement((0.0, 0.3), z=0.0).T_action_seq, atol=1e-9)
 
@@ -204,8 +221,48 @@ def test_candidates_keep_order_and_scores_and_only_placements_on_the_table_move(
     delta = out[0].stages[0].T_action_seq @ np.linalg.inv(grasp.T_action_seq)
     np.testing.assert_allclose(delta[0], delta[1], atol=1e-12)
     on_a_rack = refine_candidates(chains, cloud, [None, "rack"], RefineConfig(grasp=False))
-    np.testing.assert_array_equal(on_a_rack[0].stages[1].T_action_seq, chains[0].stages[1].T_action_seq)
-    np.testing.assert_array_equal(on_a_rack[0].stages[0].T_action_seq, grasp.T_action_seq)
+    assert on_a_rack[0] is chains[0]  # nothing to refine: the chain itself
+
+
+def test_a_refined_grasp_moves_its_approach_and_a_rope_grasp_is_left_alone() -> None:
+    cloud = _cloud()
+    T_pad_on_wall = _top_down(0.0, 0.03, 0.06)  # the -y pad lands on the box
+    assert not check_grasp(cloud.points, T_pad_on_wall).clear
+    grasp = Stage.gripper("grasp the box", np.stack([T_pad_on_wall @ _lift(0.06), T_pad_on_wall]))
+    out = refine_candidates([ActionChain((grasp,))], cloud, [None])[0]
+    T_new = out.stages[0].T_action_seq
+    assert check_grasp(cloud.points, T_new[-1]).clear
+    delta = T_new @ np.linalg.inv(grasp.T_action_seq)  # the approach moved with the grasp by one correction
+    assert not np.allclose(delta[1], np.eye(4))
+    np.testing.assert_allclose(delta[0], delta[1], atol=1e-12)
+    rope = Stage.held("insert the cable", "box", np.eye(4), np.stack([np.eye(4)]), deformable=True)
+    chain = ActionChain((grasp, rope))
+    assert refine_candidates([chain], cloud, [None, "clamp"])[0] is chain
+
+
+def _lift(dz: float) -> np.ndarray:
+    T = np.eye(4)
+    T[2, 3] = -dz  # back along the approach (the TCP's -z)
+    return T
+
+
+def test_a_grasp_the_full_cloud_finds_worse_is_not_taken() -> None:
+    T = _top_down(0.0, 0.047, 0.045)
+    T_new, _ = refine_grasp(SCENE, T)
+    # a blob the thinned cloud missed, where the refined grasp's palm would be
+    blob = RNG.normal(T_new[:3, 3] - 0.067 * T_new[:3, 2], 0.002, (50, 3))
+    stage = Stage.gripper("grasp", T[None])
+    assert refine_gripper_stage(stage, SCENE, full_w=np.concatenate([SCENE, blob])) is stage
+    assert refine_gripper_stage(stage, SCENE) is not stage
+
+
+def test_a_dense_cloud_is_thinned_as_the_policy_input_and_a_small_one_kept() -> None:
+    from comok.policy.observation import SUPPORT as POLICY_SUPPORT
+
+    cloud = _cloud()
+    assert len(thinned(cloud, 2000)) == 2000 and thinned(cloud, 2000).names == cloud.names
+    assert thinned(cloud, len(cloud)) is cloud
+    assert SUPPORT == POLICY_SUPPORT
 
 
 @pytest.mark.parametrize(

@@ -88,9 +88,64 @@ def check_grasp(
 
 def grasp_clearance(points_w: NDArray[np.float64], T_w_tcp: Pose, cfg: GraspCheckConfig | None = None) -> float:
     """The largest of ``cfg.margins`` [m] at which the grasp at ``T_w_tcp`` is clear, ``-inf`` if none."""
+    pts = np.asarray(points_w, np.float64)
+    if pts.ndim != 2 or pts.shape[1] != 3:
+        raise InvalidInputError("points_w", f"shape {pts.shape}, expected (N, 3)")
+    return float(clearance_batch(pts, np.asarray(T_w_tcp, np.float64)[None], cfg)[0])
+
+
+def clearance_batch(
+    points_w: NDArray[np.float64], T_w_tcp: NDArray[np.float64], cfg: GraspCheckConfig | None = None
+) -> NDArray[np.float64]:
+    """The grasp check's clearance (:func:`comok.planning.grasp_check.grasp_clearance`) at each of
+    the poses ``T_w_tcp (P, 4, 4)``: per pose the largest of ``cfg.margins`` [m] at which it is
+    clear, ``-inf`` if none. ``(P,)``.
+
+    Only point-pose pairs inside the hand's box grown by the largest margin are tested. For each
+    pair and opening the test computes the margin the hand's boxes would need to reach the point,
+    ``min over boxes of max(|dx| - hx, |dy| - hy, |dz| - hz)``; the point is inside the hand grown by
+    ``m`` when that is below ``m``, so every margin of the ladder reads the same array."""
     cfg = cfg or GraspCheckConfig()
-    near = _near_hand(points_w, T_w_tcp, cfg.margins[0])  # the cloud moved once, for every margin
-    return next((m for m in cfg.margins if _check_near(near, cfg, m).clear), -math.inf)
+    T = np.asarray(T_w_tcp, np.float64)
+    P = len(T)
+    out = np.full(P, -np.inf)
+    pts = np.asarray(points_w, np.float64)
+    if P == 0 or len(pts) == 0:
+        return out
+    T_tcp_w = inverse(T)
+    p = pts[None] @ T_tcp_w[:, :3, :3].transpose(0, 2, 1) + T_tcp_w[:, None, :3, 3]  # (P, N, 3)
+    low, high = _hand_bounds()
+    pose, idx = np.nonzero(np.all((p > low - cfg.margins[0]) & (p < high + cfg.margins[0]), axis=-1))
+    if len(pose) == 0:
+        return out  # nothing near any hand: nothing between the pads either
+    q = p[pose, idx]  # (K, 3): the pairs that can touch the hand; pose ascending
+    poses, starts = np.unique(pose, return_index=True)
+    widths, centres, halves = _opening_boxes(cfg.openings, cfg.min_opening)
+    # The hand is mirror-symmetric about its y = 0 plane (hand_boxes_tcp: palm, then the left link
+    # and pad, then their mirror images), so a finger box is reached from |y| by its left twin.
+    abs_y = np.abs(q[:, 1])[:, None]  # (K, 1)
+    palm = (np.abs(q - centres[0, 0]) - halves[0, 0]).max(axis=1)  # (K,): the same at every opening
+    need = np.repeat(palm[:, None], len(widths), axis=1)
+    for b in (1, 2):
+        c, h = centres[:, b], halves[:, b]  # (O, 3); x and z the same at every opening
+        xz = np.maximum(np.abs(q[:, 0] - c[0, 0]) - h[0, 0], np.abs(q[:, 2] - c[0, 2]) - h[0, 2])  # (K,)
+        np.minimum(need, np.maximum(xz[:, None], np.abs(abs_y - c[:, 1]) - h[:, 1]), out=need)
+    slab = (np.abs(q[:, 0]) <= PAD_HALF[0]) & (np.abs(q[:, 2]) <= PAD_HALF[2])
+    between = slab[:, None] & (np.abs(q[:, 1])[:, None] < widths / 2)  # (K, O)
+
+    def per_pose(flags: NDArray[np.bool_]) -> NDArray[np.int64]:
+        counts = np.zeros((P, flags.shape[1]), np.int64)
+        counts[poses] = np.add.reduceat(flags.astype(np.int32), starts, axis=0)
+        return counts
+
+    enough = per_pose(between) >= cfg.min_points  # (P, O)
+    nearest = np.full((P, len(widths)), np.inf)  # (P, O): with no collision allowed, one minimum per pose
+    nearest[poses] = np.minimum.reduceat(need, starts, axis=0)
+    for margin in cfg.margins:  # strictest first: a pose keeps the first margin it is clear at
+        free = nearest >= margin if cfg.max_collisions == 0 else per_pose(need < margin) <= cfg.max_collisions
+        clear = (free & enough).any(axis=1)
+        out[clear & np.isinf(out)] = margin
+    return out
 
 
 def _near_hand(points_w: NDArray[np.float64], T_w_tcp: Pose, margin: float) -> NDArray[np.float64]:

@@ -101,6 +101,13 @@ class _PointSets:
         return self.cache[name, env_name]
 
 
+def releases(chain: ActionChain, i: int) -> bool:
+    """Whether stage ``i`` of ``chain`` lets go of its object at its last frame: a held stage that
+    is the last of its hold (the chain ends or a grasp follows)."""
+    stages = chain.stages
+    return not stages[i].is_gripper and (i + 1 == len(stages) or stages[i + 1].is_gripper)
+
+
 def release_overlaps(
     chain: ActionChain,
     cloud: Any,
@@ -113,11 +120,9 @@ def release_overlaps(
     ``env[i]`` the ``o_env`` instance of stage ``i`` (or None)."""
     cfg = cfg or PlaceCheckConfig()
     sets = _sets or _PointSets(cloud)
-    stages = chain.stages
     out = []
-    for i, stage in enumerate(stages):
-        releases = not stage.is_gripper and (i + 1 == len(stages) or stages[i + 1].is_gripper)
-        if not releases or stage.deformable or stage.manipulated not in cloud.names:
+    for i, stage in enumerate(chain.stages):
+        if not releases(chain, i) or stage.deformable or stage.manipulated not in cloud.names:
             continue
         own, others = sets.get(stage.manipulated, env[i] if i < len(env) else None)
         M = stage.T_action_seq[-1] @ inverse(stage.T_affordance)

@@ -53,12 +53,12 @@ from numpy.typing import NDArray
 from comok.action import ActionChain, Stage
 from comok.errors import InvalidInputError
 from comok.geometry.numpy_api import inverse
-from comok.planning.grasp_check import GraspCheckConfig, _hand_bounds, _opening_boxes
-from comok.worlds.gripper import PAD_HALF
+from comok.planning.grasp_check import GraspCheckConfig, _hand_bounds, clearance_batch
+from comok.planning.place_check import releases
 
 Pose = NDArray[np.float64]
 CHUNK = 48  # grasp offsets or placement shifts judged per batch, cheapest first
-SUPPORT = "table"  # the o_env name of a placement (comok.policy.observation.SUPPORT)
+SUPPORT = "table"  # the o_env name of a placement; comok.policy.observation.SUPPORT (tested equal)
 
 
 @dataclass(frozen=True)
@@ -68,8 +68,9 @@ class RefineConfig:
     the approach axis; yaw_cost [m/rad]: how a turn weighs against a shift; place: refine
     placements; place_reach, place_step [m]: the horizontal shift grid; place_clearance [m]: the
     footprint gap kept to other objects; level_within_deg: the largest tilt of a face levelled;
-    max_points: a denser cloud is thinned to this many points first, as the policy's input is
-    (:func:`thinned`; a camera's full cloud would make the search slower, not better).
+    max_points: the search runs on the cloud thinned to this many points, as the policy's input
+    is (:func:`thinned`; a camera's full cloud has some 130 000), and the full cloud then vets
+    the grasp it found.
 
     The defaults were chosen on held-out grasp and stable-placement scenes of the evaluation split
     (``docs/policy.md`` gives the figures)."""
@@ -80,7 +81,6 @@ class RefineConfig:
     depths: tuple[float, ...] = (-0.006, 0.0, 0.006, 0.012)
     yaws_deg: tuple[float, ...] = (0.0, 90.0, -30.0, 30.0)
     yaw_cost: float = 0.02
-    keep_clear: bool = False
     place: bool = True
     place_reach: float = 0.1
     place_step: float = 0.01
@@ -111,7 +111,7 @@ class RefineConfig:
 def grasp_offsets(cfg: RefineConfig) -> NDArray[np.float64]:
     """The tried TCP-frame offsets ``(P, 4, 4)``, cheapest first, the identity first of all
     (read-only: shared by every call)."""
-    n = round(cfg.closing_reach / cfg.closing_step)
+    n = int(cfg.closing_reach / cfg.closing_step + 1e-9)  # whole steps within the reach
     ys = cfg.closing_step * np.arange(-n, n + 1)  # integer steps: the zero shift is exactly zero
     costs, offsets = [], []
     for yaw in cfg.yaws_deg:
@@ -128,68 +128,6 @@ def grasp_offsets(cfg: RefineConfig) -> NDArray[np.float64]:
     return out
 
 
-def clearance_batch(
-    points_w: NDArray[np.float64], T_w_tcp: NDArray[np.float64], cfg: GraspCheckConfig | None = None
-) -> NDArray[np.float64]:
-    """The grasp check's clearance (:func:`comok.planning.grasp_check.grasp_clearance`) at each of
-    the poses ``T_w_tcp (P, 4, 4)``: per pose the largest of ``cfg.margins`` [m] at which it is
-    clear, ``-inf`` if none. ``(P,)``.
-
-    Only point-pose pairs inside the hand's box grown by the largest margin are tested. For each
-    pair and opening the test computes the margin the hand's boxes would need to reach the point,
-    ``min over boxes of max(|dx| - hx, |dy| - hy, |dz| - hz)``; the point is inside the hand grown by
-    ``m`` when that is below ``m``, so every margin of the ladder reads the same array."""
-    cfg = cfg or GraspCheckConfig()
-    T = np.asarray(T_w_tcp, np.float64)
-    P = len(T)
-    out = np.full(P, -np.inf)
-    pts = np.asarray(points_w, np.float64)
-    if P == 0 or len(pts) == 0:
-        return out
-    T_tcp_w = inverse(T)
-    p = pts[None] @ T_tcp_w[:, :3, :3].transpose(0, 2, 1) + T_tcp_w[:, None, :3, 3]  # (P, N, 3)
-    low, high = _hand_bounds()
-    pose, idx = np.nonzero(np.all((p > low - cfg.margins[0]) & (p < high + cfg.margins[0]), axis=-1))
-    if len(pose) == 0:
-        return out  # nothing near any hand: nothing between the pads either
-    q = p[pose, idx]  # (K, 3): the pairs that can touch the hand; pose ascending
-    poses, starts = np.unique(pose, return_index=True)
-    widths, centres, halves = _opening_boxes(cfg.openings, cfg.min_opening)
-    # The hand is mirror-symmetric about its y = 0 plane (hand_boxes_tcp), so a finger's box is reached
-    # from |y| by its positive-side twin: boxes 1 and 2 (left link and pad) stand for 3 and 4.
-    q32 = q.astype(np.float32)
-    abs_y = np.abs(q32[:, 1])[:, None]  # (K, 1)
-    palm = _box_need(q32, centres[0, 0], halves[0, 0])  # (K,): the palm is the same at every opening
-    need = np.broadcast_to(palm[:, None], (len(q), len(widths))).copy()
-    for b in (1, 2):
-        c, h = centres[:, b], halves[:, b]  # (O, 3); x and z the same at every opening
-        xz = np.maximum(np.abs(q32[:, 0] - c[0, 0]) - h[0, 0], np.abs(q32[:, 2] - c[0, 2]) - h[0, 2])  # (K,)
-        y = np.abs(abs_y - c[:, 1].astype(np.float32)) - h[:, 1].astype(np.float32)  # (K, O)
-        np.minimum(need, np.maximum(xz[:, None], y), out=need)
-    slab = (np.abs(q[:, 0]) <= PAD_HALF[0]) & (np.abs(q[:, 2]) <= PAD_HALF[2])
-    between = slab[:, None] & (np.abs(q[:, 1])[:, None] < widths / 2)  # (K, O)
-
-    def per_pose(flags: NDArray[np.bool_]) -> NDArray[np.int64]:
-        counts = np.zeros((P, flags.shape[1]), np.int64)
-        counts[poses] = np.add.reduceat(flags.astype(np.int32), starts, axis=0)
-        return counts
-
-    enough = per_pose(between) >= cfg.min_points  # (P, O)
-    nearest = np.full((P, len(widths)), np.inf)  # (P, O): with no collision allowed, one minimum per pose
-    nearest[poses] = np.minimum.reduceat(need, starts, axis=0)
-    for margin in cfg.margins:  # strictest first: a pose keeps the first margin it is clear at
-        free = nearest >= margin if cfg.max_collisions == 0 else per_pose(need < margin) <= cfg.max_collisions
-        clear = (free & enough).any(axis=1)
-        out[clear & np.isinf(out)] = margin
-    return out
-
-
-def _box_need(q: NDArray[np.float32], centre: NDArray[np.float64], half: NDArray[np.float64]) -> NDArray[np.float32]:
-    """Per point of ``q (K, 3)``: the margin a box needs to reach it, ``max(|q - c| - h)``. ``(K,)``"""
-    out: NDArray[np.float32] = (np.abs(q - centre.astype(np.float32)) - half.astype(np.float32)).max(axis=1)
-    return out
-
-
 def refine_grasp(
     points_w: NDArray[np.float64],
     T_w_tcp: Pose,
@@ -201,8 +139,8 @@ def refine_grasp(
     cfg, check = cfg or RefineConfig(), check or GraspCheckConfig()
     T = np.asarray(T_w_tcp, np.float64)
     own = clearance_batch(points_w, T[None], check)[0]
-    if own == check.margins[0] or (cfg.keep_clear and own > -math.inf):
-        return T, float(own)  # nothing to gain, or clear enough to keep
+    if own == check.margins[0]:
+        return T, float(own)  # clear at the strictest margin: nothing to gain
     offsets = grasp_offsets(cfg)
     low, high = _hand_bounds()
     corner = np.maximum(np.abs(low), np.abs(high)) + check.margins[0]
@@ -221,24 +159,32 @@ def refine_grasp(
     return best_pose, best
 
 
-def refine_gripper_stage(stage: Stage, points_w: NDArray[np.float64], cfg: RefineConfig | None = None) -> Stage:
-    """``stage`` with its grasp refined (:func:`refine_grasp`); its other frames moved alike (the
-    same stage when the grasp is kept)."""
+def refine_gripper_stage(
+    stage: Stage,
+    points_w: NDArray[np.float64],
+    cfg: RefineConfig | None = None,
+    full_w: NDArray[np.float64] | None = None,
+) -> Stage:
+    """``stage`` with its grasp refined (:func:`refine_grasp`) on ``points_w``; its other frames
+    moved alike. With ``full_w`` (the cloud ``points_w`` was thinned from) the refined grasp is
+    kept only if it is clearer there too than the grasp it replaces, so the grasp check that orders
+    the candidates on the full cloud never finds it worse. The same stage when the grasp is kept."""
     T_grasp = stage.T_action_seq[-1]
     T_new, _ = refine_grasp(points_w, T_grasp, cfg)
     if T_new is T_grasp:
-        return stage  # kept as it is
+        return stage
+    if full_w is not None and len(full_w) > len(points_w):
+        before, after = clearance_batch(full_w, np.stack([T_grasp, T_new]))
+        if not after > before:
+            return stage
     delta = T_new @ inverse(T_grasp)  # the world-frame correction
     return Stage.gripper(stage.task, delta @ stage.T_action_seq)
 
 
 def is_placement(chain: ActionChain, i: int, env: Sequence[str | None]) -> bool:
-    """Whether stage ``i`` of ``chain`` sets a rigid object down on the support: held, rigid, its
-    ``o_env`` the support, and the last stage of its hold (it releases)."""
-    stages = chain.stages
-    stage = stages[i]
-    releases = i + 1 == len(stages) or stages[i + 1].is_gripper
-    return not stage.is_gripper and not stage.deformable and releases and i < len(env) and env[i] == SUPPORT
+    """Whether stage ``i`` of ``chain`` sets a rigid object down on the support: rigid, releasing
+    (:func:`comok.planning.place_check.releases`) and its ``o_env`` the support."""
+    return releases(chain, i) and not chain.stages[i].deformable and i < len(env) and env[i] == SUPPORT
 
 
 def resting_axes(own_w: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -275,7 +221,7 @@ def turn_upright(T_seq: NDArray[np.float64], axis_w: NDArray[np.float64], within
 @functools.lru_cache(maxsize=8)
 def _place_shifts(reach: float, step: float) -> NDArray[np.float64]:
     """Horizontal shifts ``(S, 2)`` [m] on the grid within ``reach``, shortest first (zero first)."""
-    n = round(reach / step)
+    n = int(reach / step + 1e-9)
     g = step * np.arange(-n, n + 1)
     xy = np.stack(np.meshgrid(g, g, indexing="ij"), -1).reshape(-1, 2)
     xy = xy[np.linalg.norm(xy, axis=1) <= reach + 1e-9]
@@ -348,37 +294,28 @@ def refine_candidates(
     labelled: Any = None,
 ) -> list[ActionChain]:
     """``chains`` refined on ``cloud`` (a :class:`~comok.sensors.PointCloud` without the robot's
-    points; thinned to ``cfg.max_points``), in the same order with the same scores. ``env[i]``: stage ``i``'s ``o_env``;
-    placements read the instance labels of ``labelled`` when given (grounded regions), else
-    ``cloud``'s."""
-    from comok.policy.observation import support_mask
+    points; searched on it thinned to ``cfg.max_points``, a refined grasp kept only if the full
+    cloud finds it clearer too), in the same order with the same scores; a chain nothing changed
+    is returned itself. ``env[i]``: stage ``i``'s ``o_env``; placements read the instance labels of
+    ``labelled`` when given (grounded regions), else ``cloud``'s."""
+    from comok.planning.place_check import _PointSets
 
     cfg = cfg or RefineConfig()
+    full = np.asarray(cloud.points, np.float64)
     cloud = thinned(cloud, cfg.max_points)
     points = np.asarray(cloud.points, np.float64)
-    labels = cloud if labelled is None else thinned(labelled, cfg.max_points)
-    sets: dict[tuple[str, str | None], tuple[NDArray[np.float64], NDArray[np.float64]]] = {}
-    support = support_mask(labels)
-    support_z = float(np.median(labels.points[support, 2])) if support.any() else None
-
-    def point_sets(name: str, env_name: str | None) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-        if (name, env_name) not in sets:
-            names, instance, pts = tuple(labels.names), labels.instance, np.asarray(labels.points, np.float64)
-            own = instance == names.index(name)
-            keep = ~own & ~support & (instance >= 0)
-            if env_name in names:
-                keep &= instance != names.index(env_name)
-            sets[name, env_name] = (pts[own], pts[keep])
-        return sets[name, env_name]
+    sets = _PointSets(cloud if labelled is None else thinned(labelled, cfg.max_points))
+    support_z = float(np.median(sets.points[sets.support, 2])) if sets.support.any() else None
 
     out = []
     for chain in chains:
         stages = list(chain.stages)
         for i, stage in enumerate(stages):
             if stage.is_gripper and cfg.grasp and not (i + 1 < len(stages) and stages[i + 1].deformable):
-                stages[i] = refine_gripper_stage(stage, points, cfg)
-            elif cfg.place and is_placement(chain, i, env) and stage.manipulated in labels.names:
-                own, others = point_sets(stage.manipulated, env[i])
+                stages[i] = refine_gripper_stage(stage, points, cfg, full)
+            elif cfg.place and is_placement(chain, i, env) and stage.manipulated in sets.cloud.names:
+                own, others = sets.get(stage.manipulated, env[i])
                 stages[i] = refine_placement(stage, own, others, support_z, cfg)
-        out.append(replace(chain, stages=tuple(stages)))
+        unchanged = all(a is b for a, b in zip(stages, chain.stages, strict=True))
+        out.append(chain if unchanged else replace(chain, stages=tuple(stages)))
     return out

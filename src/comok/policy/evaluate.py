@@ -238,6 +238,8 @@ def evaluate_task(
         if task in SPARSE:
             for key, v in closest_errors(chains, record.chains).items():
                 errors.setdefault(key, []).extend(v.tolist())
+        if task not in DENSE and not cfg.execute_sparse:
+            continue  # the errors are all there is to measure
         cloud = observed_cloud(record)
         refined = refine_candidates(chains, cloud, record.stage_env) if cfg.refine else chains
         outcome: dict[int, bool] = {}  # id(chain) -> valid, so a chain in several orders runs once
