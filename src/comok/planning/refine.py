@@ -16,7 +16,9 @@ is tried: shifts along the closing axis within ``closing_reach``, shifts along t
 the margins of its ladder; the refined grasp is the offset clear at the largest margin, the
 cheapest of those (cost: shift [m] + ``yaw_cost`` [m/rad] x turn), the candidate's own pose first.
 A grasp clear at no offset is kept as it is. The stage's earlier frames (the approach) move with
-the grasp by the same world-frame correction.
+the grasp by the same world-frame correction. The search runs on the cloud thinned to
+``max_points`` as the policy's input is; on a denser cloud the refined grasp must then be clearer
+than the one it replaces on the full cloud too, which the candidates are ordered on.
 
 **Placements** (held rigid stages that release their object onto the support, ``o_env`` =
 ``"table"``): with the object's observed points moved by the stage's object motion
