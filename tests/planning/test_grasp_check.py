@@ -19,16 +19,13 @@ from comok.planning.grasp_check import (
 )
 from comok.worlds.gripper import MAX_OPENING
 
+from .clouds import box_surface
+
 RNG = np.random.default_rng(0)
 
 
 def _box_surface(half: tuple[float, float, float], centre: tuple[float, float, float], n: int = 4000) -> np.ndarray:
-    """Points spread over the faces of an axis-aligned box [m]."""
-    h = np.asarray(half)
-    p = RNG.uniform(-1.0, 1.0, (n, 3))
-    axis = RNG.integers(0, 3, n)
-    p[np.arange(n), axis] = np.sign(p[np.arange(n), axis])
-    return p * h + np.asarray(centre)
+    return box_surface(half, centre, n, RNG)
 
 
 def _table(z: float = 0.0, step: float = 0.004) -> np.ndarray:

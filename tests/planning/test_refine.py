@@ -11,6 +11,7 @@ import pytest
 
 from comok.action import ActionChain, Stage
 from comok.errors import InvalidInputError
+from comok.geometry.numpy_api import so3_exp
 from comok.planning.grasp_check import GraspCheckConfig, check_grasp, clearance_batch, grasp_clearance
 from comok.planning.refine import (
     SUPPORT,
@@ -26,15 +27,13 @@ from comok.planning.refine import (
 )
 from comok.sensors import PointCloud
 
+from .clouds import box_surface
+
 RNG = np.random.default_rng(0)
 
 
 def _box_surface(half: tuple[float, float, float], centre: tuple[float, float, float], n: int = 3000) -> np.ndarray:
-    """Points spread over the faces of an axis-aligned box [m]."""
-    p = RNG.uniform(-1.0, 1.0, (n, 3))
-    axis = RNG.integers(0, 3, n)
-    p[np.arange(n), axis] = np.sign(p[np.arange(n), axis])
-    return p * np.asarray(half) + np.asarray(centre)
+    return box_surface(half, centre, n, RNG)
 
 
 def _table(step: float = 0.005, half: float = 0.2) -> np.ndarray:
@@ -62,7 +61,9 @@ def test_batched_clearance_equals_the_grasp_check() -> None:
         T = _top_down(*rng.uniform((-0.03, -0.06, 0.01), (0.03, 0.06, 0.08)), closing="xy"[k % 2])
         if k % 3 == 0:  # a third of them tilted about a random axis
             axis = rng.normal(size=3)
-            T[:3, :3] = Stage.gripper("g", T[None]).T_action_seq[0, :3, :3] @ _axis_angle(axis, rng.uniform(0.1, 0.8))
+            T[:3, :3] = Stage.gripper("g", T[None]).T_action_seq[0, :3, :3] @ so3_exp(
+                axis / np.linalg.norm(axis) * rng.uniform(0.1, 0.8)
+            )
         poses.append(T)
     batched = clearance_batch(SCENE, np.stack(poses))
     single = [_check_ladder(SCENE, T, GraspCheckConfig()) for T in poses]
@@ -73,12 +74,6 @@ def test_batched_clearance_equals_the_grasp_check() -> None:
         _check_ladder(SCENE, T, tolerant) for T in poses
     ]
     assert clearance_batch(np.zeros((0, 3)), np.stack(poses)).tolist() == [-math.inf] * 60
-
-
-def _axis_angle(axis: np.ndarray, angle: float) -> np.ndarray:
-    k = axis / np.linalg.norm(axis)
-    K = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
-    return np.eye(3) + math.sin(angle) * K + (1.0 - math.cos(angle)) * K @ K
 
 
 def _check_ladder(points: np.ndarray, T: np.ndarray, cfg: GraspCheckConfig) -> float:

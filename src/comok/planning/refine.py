@@ -54,7 +54,7 @@ from numpy.typing import NDArray
 
 from comok.action import ActionChain, Stage
 from comok.errors import InvalidInputError
-from comok.geometry.numpy_api import inverse
+from comok.geometry.numpy_api import inverse, so3_exp
 from comok.planning.grasp_check import GraspCheckConfig, _hand_bounds, clearance_batch
 from comok.planning.place_check import releases
 
@@ -211,9 +211,7 @@ def turn_upright(T_seq: NDArray[np.float64], axis_w: NDArray[np.float64], within
     sin = float(np.linalg.norm(axis))
     if sin < 1e-12:
         return T_seq
-    k = axis / sin
-    K = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
-    R = np.eye(3) + sin * K + (1.0 - cos) * K @ K  # Rodrigues: rotates z onto up
+    R = so3_exp(axis / sin * math.atan2(sin, cos))  # the turn about z x up that takes z onto up
     A = np.eye(4)
     A[:3, :3] = R
     A[:3, 3] = T_seq[-1, :3, 3] - R @ T_seq[-1, :3, 3]
@@ -271,6 +269,14 @@ def refine_placement(
     return replace(stage, T_action_seq=seq)
 
 
+def _refinable(chain: ActionChain, i: int, env: Sequence[str | None], cfg: RefineConfig) -> bool:
+    """Whether stage ``i`` of ``chain`` is one ``cfg`` refines: a grasp of a rigid object, or a placement."""
+    stages = chain.stages
+    if stages[i].is_gripper:
+        return cfg.grasp and not (i + 1 < len(stages) and stages[i + 1].deformable)
+    return cfg.place and is_placement(chain, i, env)
+
+
 def thinned(cloud: Any, max_points: int, seed: int = 0) -> Any:
     """``cloud`` with at most ``max_points`` points: farthest-point sampling that caps the support's
     share, as the policy's input is resampled (:func:`comok.data.schema.resample_indices`,
@@ -303,6 +309,8 @@ def refine_candidates(
     from comok.planning.place_check import _PointSets
 
     cfg = cfg or RefineConfig()
+    if not any(_refinable(chain, i, env, cfg) for chain in chains for i in range(len(chain.stages))):
+        return list(chains)  # nothing to refine (a rope's chains): no thinning either
     full = np.asarray(cloud.points, np.float64)
     cloud = thinned(cloud, cfg.max_points)
     points = np.asarray(cloud.points, np.float64)
@@ -313,9 +321,11 @@ def refine_candidates(
     for chain in chains:
         stages = list(chain.stages)
         for i, stage in enumerate(stages):
-            if stage.is_gripper and cfg.grasp and not (i + 1 < len(stages) and stages[i + 1].deformable):
+            if not _refinable(chain, i, env, cfg):
+                continue
+            if stage.is_gripper:
                 stages[i] = refine_gripper_stage(stage, points, cfg, full)
-            elif cfg.place and is_placement(chain, i, env) and stage.manipulated in sets.cloud.names:
+            elif stage.manipulated in sets.cloud.names:
                 own, others = sets.get(stage.manipulated, env[i])
                 stages[i] = refine_placement(stage, own, others, support_z, cfg)
         unchanged = all(a is b for a, b in zip(stages, chain.stages, strict=True))
