@@ -70,6 +70,14 @@ class PolicyConfig:
             network becomes exactly invariant to turning the scene (up to the half turn that an
             axis leaves open). A warm start may switch it on (:data:`EXTENSIONS`): a network
             trained with ``rotate_z`` augmentation has seen every turn of a scene already.
+        pose_patch: Each pose token also reads the raw cloud points next to it: the
+            ``patch_points`` points nearest to each of four anchors in the pose's frame (its
+            origin, ``patch_offset`` along ``+y`` and ``-y``, where a gripper's pads are, and along
+            ``-z``, where its palm is), within ``patch_offset`` of their anchor, in the pose's frame
+            and encoded by a small PointNet (:mod:`comok.policy.patches`). Zero start, like
+            ``pose_fourier`` (:data:`EXTENSIONS`).
+        patch_points: Points per anchor of ``pose_patch``.
+        patch_offset: Anchor spacing and reach of ``pose_patch`` [normalised units].
     """
 
     width: int = 128
@@ -93,6 +101,9 @@ class PolicyConfig:
     relative_attention: bool = False
     region_shape: bool = False
     canonical_yaw: bool = False
+    pose_patch: bool = False
+    patch_points: int = 16
+    patch_offset: float = 0.07
 
     def __post_init__(self) -> None:
         positive = (
@@ -108,6 +119,7 @@ class PolicyConfig:
             "k_max",
             "fourier_bands",
             "text_dim",
+            "patch_points",
         )
         for key in positive:
             value = getattr(self, key)
@@ -123,6 +135,8 @@ class PolicyConfig:
             )
         if not (isinstance(self.rotation_power, int | float) and 0 < self.rotation_power <= 1):
             raise InvalidInputError("policy.rotation_power", f"must be in (0, 1], got {self.rotation_power!r}")
+        if not (math.isfinite(self.patch_offset) and self.patch_offset > 0):
+            raise InvalidInputError("policy.patch_offset", f"must be > 0, got {self.patch_offset!r}")
         if not 0 < self.s_min < 1:
             raise InvalidInputError("policy.s_min", f"must be in (0, 1), got {self.s_min!r}")
 
@@ -158,9 +172,13 @@ EXTENSIONS: tuple[str, ...] = (
     "relative_attention",
     "region_shape",
     "canonical_yaw",
+    "pose_patch",
+    "patch_points",
+    "patch_offset",
 )
 """What a warm start may change: options whose parameters start at zero, so that weights trained
 without them still load (the new parameters keep their zero initialisation) and compute the same
-function (``pose_fourier``, ``relative_attention``, ``region_shape``); the noise schedule's
+function (``pose_fourier``, ``relative_attention``, ``region_shape``, ``pose_patch`` with its two
+sizes); the noise schedule's
 ``rotation_power``; and ``canonical_yaw``, the frame the network sees a scene in. A fine-tune
 retrains the network for the last two."""

@@ -38,6 +38,7 @@ from comok.geometry.so3 import rot6d_to_rotmat, rotmat_to_rot6d, so3_exp, so3_lo
 from comok.policy.config import PolicyConfig
 from comok.policy.diffusion import NoiseSchedule
 from comok.policy.layers import DecoderLayer, EncoderLayer
+from comok.policy.patches import PosePatchEncoder
 from comok.policy.pointcloud import (
     SHAPE_ENTRIES,
     Grouping,
@@ -110,6 +111,8 @@ class SceneMemory:
     point_shapes: torch.Tensor | None = None  # (B, Tp, 3, 3): their groups' covariance / trace
     slot_regions: torch.Tensor | None = None  # (B, L, 2, 3, 3): each slot's stage's regions' mean group shape
     canonical: torch.Tensor | None = None  # (B, 3, 3): the turn R_c from the scene's frame to the world (canonical_yaw)
+    cloud: torch.Tensor | None = None  # (B, P, 3): the points in the frame the network sees them in (pose_patch)
+    cloud_valid: torch.Tensor | None = None  # (B, P) bool: their point_mask
 
 
 def pose_valid(
@@ -225,6 +228,9 @@ class ComokPolicy(nn.Module):
             self.region_in = nn.Linear(2 * len(SHAPE_ENTRIES), W)
             nn.init.zeros_(self.region_in.weight)
             nn.init.zeros_(self.region_in.bias)
+        self.patch: PosePatchEncoder | None = None
+        if cfg.pose_patch:  # see PolicyConfig.pose_patch; zero start keeps warm starts exact
+            self.patch = PosePatchEncoder(W, cfg.patch_points, cfg.patch_offset)
         self.level_in = nn.Sequential(nn.Linear(2 * cfg.fourier_bands, W), nn.GELU(), nn.Linear(W, W))
         relative_dim = 2 * 3 * cfg.fourier_bands + len(SHAPE_ENTRIES) if cfg.relative_attention else 0
         self.decoder = nn.ModuleList(
@@ -283,10 +289,13 @@ class ComokPolicy(nn.Module):
         if cfg.region_shape:
             assert shapes is not None
             regions = region_shapes(cfg, shapes, grouping.token_mask)[:, self.slot_stage]
-        if not cfg.relative_attention:
-            return SceneMemory(tokens, kv, cross, context, valid, slot_regions=regions, canonical=turn)
-        centres = torch.gather(points, 1, grouping.centre[..., None].expand(-1, -1, 3))
-        return SceneMemory(tokens, kv, cross, context, valid, centres, shapes, regions, turn)
+        memory = SceneMemory(tokens, kv, cross, context, valid, slot_regions=regions, canonical=turn)
+        if cfg.pose_patch:
+            memory = replace(memory, cloud=points, cloud_valid=x.point_mask)
+        if cfg.relative_attention:
+            centres = torch.gather(points, 1, grouping.centre[..., None].expand(-1, -1, 3))
+            memory = replace(memory, point_centres=centres, point_shapes=shapes)
+        return memory
 
     def stage_allowed(self, num_point_tokens: int, num_text_tokens: int) -> torch.Tensor:
         """``(L, T)``: slot of stage ``s`` may see whole-cloud tokens, text tokens and stage ``s``'s regions."""
@@ -358,6 +367,9 @@ class ComokPolicy(nn.Module):
             h = h + self.pose_position(fourier_features(T[..., :3, 3], self.cfg.fourier_bands))
         if self.region_in is not None:
             h = h + self.region_in(self.region_features(memory, T))
+        if self.patch is not None:
+            assert memory.cloud is not None and memory.cloud_valid is not None
+            h = h + self.patch(memory.cloud, memory.cloud_valid, T)
         cross = memory.cross_allowed
         if cross.shape[1] > 1:  # per-slot stage masks: repeat for every chain
             cross = cross.repeat(1, N, 1)

@@ -1,0 +1,126 @@
+"""Local point patches of each pose (``PolicyConfig.pose_patch``): which points a pose reads, in
+which frame, and that switching them on starts as the model without them."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import pytest
+import torch
+
+from comok.errors import InvalidInputError
+from comok.geometry import se3
+from comok.policy.config import PolicyConfig
+from comok.policy.model import ComokPolicy
+from comok.policy.patches import ANCHORS, HIDDEN, PosePatchEncoder, gather_patches
+from comok.policy.trainer import load_extended
+from tests.policy.synthetic import TINY, random_inputs
+from tests.policy.test_model import assert_padding_invisible, model, poses, run
+
+OFFSET = 0.1
+ANCHOR_POINTS = torch.tensor(ANCHORS, dtype=torch.float64) * OFFSET
+
+
+def one_pose(T: torch.Tensor) -> torch.Tensor:
+    return T.reshape(1, 1, 1, 4, 4)
+
+
+def test_patch_holds_the_nearest_points_in_the_pose_frame() -> None:
+    """A pose at a known place and turn reads the points near each anchor at their coordinates in
+    its own frame; points out of an anchor's reach are masked, invalid points never picked."""
+    gen = torch.Generator().manual_seed(0)
+    T = se3.random_se3(translation_std=0.5, generator=gen, dtype=torch.float64)
+    R, t = T[:3, :3], T[:3, 3]
+    near_local = torch.tensor([[0.01, 0.12, 0.0], [0.0, -0.115, 0.02], [0.0, 0.0, -0.13]], dtype=torch.float64)
+    far_local = torch.tensor([[0.0, 0.5, 0.0], [0.3, 0.0, 0.0]], dtype=torch.float64)
+    hidden_local = torch.tensor([[0.0, 0.1, 0.0]], dtype=torch.float64)  # on the +y anchor, but invalid
+    local = torch.cat((near_local, far_local, hidden_local))
+    points = (t + local @ R.T)[None]
+    valid = torch.tensor([[True] * 5 + [False]])
+    got, mask = gather_patches(points, valid, one_pose(T), ANCHOR_POINTS, 2, OFFSET)
+    got, mask = got[0, 0, 0], mask[0, 0, 0]  # (A, k, 3), (A, k)
+    for a, want in ((1, near_local[0]), (2, near_local[1]), (3, near_local[2])):
+        assert mask[a, 0]
+        assert torch.allclose(got[a, 0], want, atol=1e-12)
+    assert not mask[0].any()  # nothing valid within 0.1 of the origin: the near points lie 0.115+ away
+    assert not mask[1, 1] and not mask[2, 1]  # each side's second nearest is out of reach
+    for a in range(4):
+        for j in range(2):
+            if mask[a, j]:
+                assert not torch.allclose(got[a, j], hidden_local[0])
+
+
+def test_patches_move_with_the_scene_and_the_pose() -> None:
+    """Turning and shifting the cloud and the poses together leaves every patch unchanged."""
+    gen = torch.Generator().manual_seed(1)
+    points = 0.3 * torch.randn(1, 400, 3, generator=gen, dtype=torch.float64)
+    valid = torch.rand(1, 400, generator=gen) > 0.1
+    T = se3.random_se3(1, 2, 3, translation_std=0.2, generator=gen, dtype=torch.float64)
+    G = se3.random_se3(translation_std=1.0, generator=gen, dtype=torch.float64)
+    moved_points = points @ G[:3, :3].T + G[:3, 3]
+    a, ma = gather_patches(points, valid, T, ANCHOR_POINTS, 8, OFFSET)
+    b, mb = gather_patches(moved_points, valid, G @ T, ANCHOR_POINTS, 8, OFFSET)
+    assert torch.equal(ma, mb)
+    assert ma.any()
+    assert torch.allclose(a[ma], b[mb], atol=1e-10)
+
+
+def test_encoder_reads_zero_where_no_point_is_in_reach() -> None:
+    """Before the zero-started projection, an anchor in free space reads zeros and one next to
+    points does not."""
+    enc = PosePatchEncoder(16, 4, OFFSET)
+    points = torch.tensor([[[0.0, 0.1, 0.0], [0.0, 0.11, 0.01]]])
+    T = one_pose(torch.eye(4))
+    _, mask = gather_patches(points, torch.ones(1, 2, dtype=torch.bool), T, enc.anchors, 4, OFFSET)
+    assert mask[0, 0, 0, 1].all() and not mask[0, 0, 0, 2].any()
+
+    def read_anchor(a: int) -> torch.Tensor:
+        """The output with the projection reading anchor ``a``'s first 16 features."""
+        weight = torch.zeros(16, 4 * HIDDEN)
+        weight[:, a * HIDDEN : a * HIDDEN + 16] = torch.eye(16)
+        with torch.no_grad():
+            enc.out.weight.copy_(weight)
+            return enc(points, torch.ones(1, 2, dtype=torch.bool), T)
+
+    assert torch.equal(read_anchor(2), torch.zeros(1, 1, 1, 16))  # -y: free space
+    assert read_anchor(1).abs().sum() > 0
+
+
+def test_pose_patch_starts_as_the_model_without_it_and_reads_the_points() -> None:
+    m, x = model(), random_inputs(2)
+    T, s = poses()
+    T = T.clone()
+    T[..., :3, 3] = 0.4 * T[..., :3, 3]  # poses among the blobs, so that patches hold points
+    v = run(m, x, T, s)
+    patched = ComokPolicy(replace(TINY, pose_patch=True, patch_offset=0.3)).eval()
+    load_extended(patched, m)
+    assert torch.allclose(run(patched, x, T, s), v, atol=1e-5)
+    assert patched.patch is not None
+    with torch.no_grad():
+        patched.patch.out.weight.normal_(generator=torch.Generator().manual_seed(2))
+    assert not torch.allclose(run(patched, x, T, s), v, atol=1e-4)
+    assert_padding_invisible(patched, x, T, s)
+
+
+def test_patch_settings_are_validated() -> None:
+    with pytest.raises(InvalidInputError, match="patch_offset"):
+        PolicyConfig(pose_patch=True, patch_offset=0.0)
+    with pytest.raises(InvalidInputError, match="patch_points"):
+        PolicyConfig(pose_patch=True, patch_points=0)
+
+
+def test_tree_and_dense_neighbours_agree() -> None:
+    """The k-d tree (CPU) and the dense ``topk`` pick the same points within reach."""
+    from comok.policy.patches import nearest_within
+
+    gen = torch.Generator().manual_seed(5)
+    points = torch.randn(2, 600, 3, generator=gen) * 0.3
+    valid = torch.rand(2, 600, generator=gen) > 0.2
+    valid[1] = False  # a scene with no valid point finds nothing
+    queries = torch.randn(2, 50, 3, generator=gen) * 0.3
+    a_idx, a_in = nearest_within(points, valid, queries, 8, 0.12, tree=True)
+    b_idx, b_in = nearest_within(points, valid, queries, 8, 0.12, tree=False)
+    assert torch.equal(a_in, b_in)
+    assert a_in[0].any() and not a_in[0].all() and not a_in[1].any()
+    assert torch.equal(a_idx[a_in], b_idx[b_in])
+    assert valid[0][a_idx[0][a_in[0]]].all()
