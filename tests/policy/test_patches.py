@@ -12,7 +12,7 @@ from comok.errors import InvalidInputError
 from comok.geometry import se3
 from comok.policy.config import PolicyConfig
 from comok.policy.model import ComokPolicy
-from comok.policy.patches import ANCHORS, HIDDEN, PosePatchEncoder, gather_patches
+from comok.policy.patches import ANCHORS, HIDDEN, CloudIndex, PosePatchEncoder, gather_patches, patch_moments
 from comok.policy.trainer import load_extended
 from tests.policy.synthetic import TINY, random_inputs
 from tests.policy.test_model import assert_padding_invisible, model, poses, run
@@ -37,7 +37,7 @@ def test_patch_holds_the_nearest_points_in_the_pose_frame() -> None:
     local = torch.cat((near_local, far_local, hidden_local))
     points = (t + local @ R.T)[None]
     valid = torch.tensor([[True] * 5 + [False]])
-    got, mask = gather_patches(points, valid, one_pose(T), ANCHOR_POINTS, 2, OFFSET)
+    got, mask = gather_patches(CloudIndex(points, valid), one_pose(T), ANCHOR_POINTS, 2, OFFSET)
     got, mask = got[0, 0, 0], mask[0, 0, 0]  # (A, k, 3), (A, k)
     for a, want in ((1, near_local[0]), (2, near_local[1]), (3, near_local[2])):
         assert mask[a, 0]
@@ -58,8 +58,8 @@ def test_patches_move_with_the_scene_and_the_pose() -> None:
     T = se3.random_se3(1, 2, 3, translation_std=0.2, generator=gen, dtype=torch.float64)
     G = se3.random_se3(translation_std=1.0, generator=gen, dtype=torch.float64)
     moved_points = points @ G[:3, :3].T + G[:3, 3]
-    a, ma = gather_patches(points, valid, T, ANCHOR_POINTS, 8, OFFSET)
-    b, mb = gather_patches(moved_points, valid, G @ T, ANCHOR_POINTS, 8, OFFSET)
+    a, ma = gather_patches(CloudIndex(points, valid), T, ANCHOR_POINTS, 8, OFFSET)
+    b, mb = gather_patches(CloudIndex(moved_points, valid), G @ T, ANCHOR_POINTS, 8, OFFSET)
     assert torch.equal(ma, mb)
     assert ma.any()
     assert torch.allclose(a[ma], b[mb], atol=1e-10)
@@ -68,10 +68,11 @@ def test_patches_move_with_the_scene_and_the_pose() -> None:
 def test_encoder_reads_zero_where_no_point_is_in_reach() -> None:
     """Before the zero-started projection, an anchor in free space reads zeros and one next to
     points does not."""
-    enc = PosePatchEncoder(16, 4, OFFSET)
+    enc = PosePatchEncoder(16, 4, OFFSET, "pointnet")
     points = torch.tensor([[[0.0, 0.1, 0.0], [0.0, 0.11, 0.01]]])
+    cloud = CloudIndex(points, torch.ones(1, 2, dtype=torch.bool))
     T = one_pose(torch.eye(4))
-    _, mask = gather_patches(points, torch.ones(1, 2, dtype=torch.bool), T, enc.anchors, 4, OFFSET)
+    _, mask = gather_patches(cloud, T, enc.anchors, 4, OFFSET)
     assert mask[0, 0, 0, 1].all() and not mask[0, 0, 0, 2].any()
 
     def read_anchor(a: int) -> torch.Tensor:
@@ -80,19 +81,20 @@ def test_encoder_reads_zero_where_no_point_is_in_reach() -> None:
         weight[:, a * HIDDEN : a * HIDDEN + 16] = torch.eye(16)
         with torch.no_grad():
             enc.out.weight.copy_(weight)
-            return enc(points, torch.ones(1, 2, dtype=torch.bool), T)
+            return enc(cloud, T)
 
     assert torch.equal(read_anchor(2), torch.zeros(1, 1, 1, 16))  # -y: free space
     assert read_anchor(1).abs().sum() > 0
 
 
-def test_pose_patch_starts_as_the_model_without_it_and_reads_the_points() -> None:
+@pytest.mark.parametrize("encoder", ["moments", "pointnet"])
+def test_pose_patch_starts_as_the_model_without_it_and_reads_the_points(encoder: str) -> None:
     m, x = model(), random_inputs(2)
     T, s = poses()
     T = T.clone()
     T[..., :3, 3] = 0.4 * T[..., :3, 3]  # poses among the blobs, so that patches hold points
     v = run(m, x, T, s)
-    patched = ComokPolicy(replace(TINY, pose_patch=True, patch_offset=0.3)).eval()
+    patched = ComokPolicy(replace(TINY, pose_patch=True, patch_offset=0.3, patch_encoder=encoder)).eval()
     load_extended(patched, m)
     assert torch.allclose(run(patched, x, T, s), v, atol=1e-5)
     assert patched.patch is not None
@@ -107,20 +109,38 @@ def test_patch_settings_are_validated() -> None:
         PolicyConfig(pose_patch=True, patch_offset=0.0)
     with pytest.raises(InvalidInputError, match="patch_points"):
         PolicyConfig(pose_patch=True, patch_points=0)
+    with pytest.raises(InvalidInputError, match="valid: \\['moments', 'pointnet'\\]"):
+        PolicyConfig(pose_patch=True, patch_encoder="voxels")
 
 
 def test_tree_and_dense_neighbours_agree() -> None:
     """The k-d tree (CPU) and the dense ``topk`` pick the same points within reach."""
-    from comok.policy.patches import nearest_within
-
     gen = torch.Generator().manual_seed(5)
     points = torch.randn(2, 600, 3, generator=gen) * 0.3
     valid = torch.rand(2, 600, generator=gen) > 0.2
     valid[1] = False  # a scene with no valid point finds nothing
     queries = torch.randn(2, 50, 3, generator=gen) * 0.3
-    a_idx, a_in = nearest_within(points, valid, queries, 8, 0.12, tree=True)
-    b_idx, b_in = nearest_within(points, valid, queries, 8, 0.12, tree=False)
+    tree = CloudIndex(points, valid)
+    assert tree.trees is not None
+    a_idx, a_in = tree.nearest_within(queries, 8, 0.12)
+    b_idx, b_in = CloudIndex(points, valid, tree=False).nearest_within(queries, 8, 0.12)
     assert torch.equal(a_in, b_in)
     assert a_in[0].any() and not a_in[0].all() and not a_in[1].any()
     assert torch.equal(a_idx[a_in], b_idx[b_in])
     assert valid[0][a_idx[0][a_in[0]]].all()
+
+
+def test_moments_of_a_patch() -> None:
+    """Nearest point, distance, share in reach, mean and second moment of one anchor's patch, in
+    units of the reach; an anchor with no point in reach reads the nearest at 0 and distance 1."""
+    anchors = torch.tensor([[0.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
+    local = torch.tensor([[[0.0, 0.05, 0.0], [0.1, 0.0, 0.0], [0.5, 0.5, 0.5]], [[0.0, 3.0, 0.0]] * 3])
+    mask = torch.tensor([[True, True, False], [False, False, False]])
+    m = patch_moments(local, mask, anchors, 0.1)  # (2, 14)
+    assert torch.allclose(m[0, :3], torch.tensor([0.0, 0.5, 0.0]))
+    assert torch.isclose(m[0, 3], torch.tensor(0.5))
+    assert torch.isclose(m[0, 4], torch.tensor(2 / 3))
+    assert torch.allclose(m[0, 5:8], torch.tensor([0.5, 0.25, 0.0]))
+    # upper triangle (xx, xy, xz, yy, yz, zz) of the mean u u^T of (0, 0.5, 0) and (1, 0, 0)
+    assert torch.allclose(m[0, 8:], torch.tensor([0.5, 0.0, 0.0, 0.125, 0.0, 0.0]))
+    assert torch.equal(m[1], torch.tensor([0.0, 0.0, 0.0, 1.0] + [0.0] * 10))

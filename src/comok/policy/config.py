@@ -9,6 +9,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from comok.errors import InvalidInputError
+from comok.policy.patches import ENCODERS
 
 TEXT_DIM = 384
 """Width of the frozen sentence embeddings (all-MiniLM-L6-v2)."""
@@ -74,8 +75,10 @@ class PolicyConfig:
             ``patch_points`` points nearest to each of four anchors in the pose's frame (its
             origin, ``patch_offset`` along ``+y`` and ``-y``, where a gripper's pads are, and along
             ``-z``, where its palm is), within ``patch_offset`` of their anchor, in the pose's frame
-            and encoded by a small PointNet (:mod:`comok.policy.patches`). Zero start, like
-            ``pose_fourier`` (:data:`EXTENSIONS`).
+            and encoded (:mod:`comok.policy.patches`). Zero start, like ``pose_fourier``
+            (:data:`EXTENSIONS`).
+        patch_encoder: How ``pose_patch`` encodes an anchor's points: ``"moments"`` (the nearest
+            point, the share in reach, their mean and second moment; cheap) or ``"pointnet"``.
         patch_points: Points per anchor of ``pose_patch``.
         patch_offset: Anchor spacing and reach of ``pose_patch`` [normalised units].
     """
@@ -102,7 +105,8 @@ class PolicyConfig:
     region_shape: bool = False
     canonical_yaw: bool = False
     pose_patch: bool = False
-    patch_points: int = 16
+    patch_encoder: str = "moments"
+    patch_points: int = 8
     patch_offset: float = 0.07
 
     def __post_init__(self) -> None:
@@ -137,6 +141,10 @@ class PolicyConfig:
             raise InvalidInputError("policy.rotation_power", f"must be in (0, 1], got {self.rotation_power!r}")
         if not (math.isfinite(self.patch_offset) and self.patch_offset > 0):
             raise InvalidInputError("policy.patch_offset", f"must be > 0, got {self.patch_offset!r}")
+        if self.patch_encoder not in ENCODERS:
+            raise InvalidInputError(
+                "policy.patch_encoder", f"unknown encoder {self.patch_encoder!r}", f"valid: {list(ENCODERS)}"
+            )
         if not 0 < self.s_min < 1:
             raise InvalidInputError("policy.s_min", f"must be in (0, 1), got {self.s_min!r}")
 
@@ -173,12 +181,13 @@ EXTENSIONS: tuple[str, ...] = (
     "region_shape",
     "canonical_yaw",
     "pose_patch",
+    "patch_encoder",
     "patch_points",
     "patch_offset",
 )
 """What a warm start may change: options whose parameters start at zero, so that weights trained
 without them still load (the new parameters keep their zero initialisation) and compute the same
-function (``pose_fourier``, ``relative_attention``, ``region_shape``, ``pose_patch`` with its two
-sizes); the noise schedule's
+function (``pose_fourier``, ``relative_attention``, ``region_shape``, ``pose_patch`` with its encoder
+and sizes); the noise schedule's
 ``rotation_power``; and ``canonical_yaw``, the frame the network sees a scene in. A fine-tune
 retrains the network for the last two."""

@@ -38,7 +38,7 @@ from comok.geometry.so3 import rot6d_to_rotmat, rotmat_to_rot6d, so3_exp, so3_lo
 from comok.policy.config import PolicyConfig
 from comok.policy.diffusion import NoiseSchedule
 from comok.policy.layers import DecoderLayer, EncoderLayer
-from comok.policy.patches import PosePatchEncoder
+from comok.policy.patches import CloudIndex, PosePatchEncoder
 from comok.policy.pointcloud import (
     SHAPE_ENTRIES,
     Grouping,
@@ -111,8 +111,7 @@ class SceneMemory:
     point_shapes: torch.Tensor | None = None  # (B, Tp, 3, 3): their groups' covariance / trace
     slot_regions: torch.Tensor | None = None  # (B, L, 2, 3, 3): each slot's stage's regions' mean group shape
     canonical: torch.Tensor | None = None  # (B, 3, 3): the turn R_c from the scene's frame to the world (canonical_yaw)
-    cloud: torch.Tensor | None = None  # (B, P, 3): the points in the frame the network sees them in (pose_patch)
-    cloud_valid: torch.Tensor | None = None  # (B, P) bool: their point_mask
+    cloud: CloudIndex | None = None  # the points in the frame the network sees them in, indexed (pose_patch)
 
 
 def pose_valid(
@@ -230,7 +229,7 @@ class ComokPolicy(nn.Module):
             nn.init.zeros_(self.region_in.bias)
         self.patch: PosePatchEncoder | None = None
         if cfg.pose_patch:  # see PolicyConfig.pose_patch; zero start keeps warm starts exact
-            self.patch = PosePatchEncoder(W, cfg.patch_points, cfg.patch_offset)
+            self.patch = PosePatchEncoder(W, cfg.patch_points, cfg.patch_offset, cfg.patch_encoder)
         self.level_in = nn.Sequential(nn.Linear(2 * cfg.fourier_bands, W), nn.GELU(), nn.Linear(W, W))
         relative_dim = 2 * 3 * cfg.fourier_bands + len(SHAPE_ENTRIES) if cfg.relative_attention else 0
         self.decoder = nn.ModuleList(
@@ -291,7 +290,7 @@ class ComokPolicy(nn.Module):
             regions = region_shapes(cfg, shapes, grouping.token_mask)[:, self.slot_stage]
         memory = SceneMemory(tokens, kv, cross, context, valid, slot_regions=regions, canonical=turn)
         if cfg.pose_patch:
-            memory = replace(memory, cloud=points, cloud_valid=x.point_mask)
+            memory = replace(memory, cloud=CloudIndex(points, x.point_mask))
         if cfg.relative_attention:
             centres = torch.gather(points, 1, grouping.centre[..., None].expand(-1, -1, 3))
             memory = replace(memory, point_centres=centres, point_shapes=shapes)
@@ -368,8 +367,8 @@ class ComokPolicy(nn.Module):
         if self.region_in is not None:
             h = h + self.region_in(self.region_features(memory, T))
         if self.patch is not None:
-            assert memory.cloud is not None and memory.cloud_valid is not None
-            h = h + self.patch(memory.cloud, memory.cloud_valid, T)
+            assert memory.cloud is not None
+            h = h + self.patch(memory.cloud, T)
         cross = memory.cross_allowed
         if cross.shape[1] > 1:  # per-slot stage masks: repeat for every chain
             cross = cross.repeat(1, N, 1)

@@ -13,19 +13,33 @@ its palm is), the patch of anchor ``i`` is the ``patch_points`` cloud points nea
 position ``t + R a_i``. Each point enters as its position in the pose's frame, ``R^T (p - t)``,
 divided by ``patch_offset``, with the anchor's one-hot code; points farther than ``patch_offset``
 from their anchor are masked out, so the patch is local whatever the cloud's density (an anchor in
-free space reads nothing). A shared PointNet (two layers, max over the points) encodes each
-anchor's patch; their concatenation is projected to the token width by a layer that starts at zero,
-so a model trained without patches can switch them on and compute the same function at its first
-step (:data:`comok.policy.config.EXTENSIONS`).
+free space reads nothing). Two encoders (``PolicyConfig.patch_encoder``) turn the ``A`` patches
+into one term of the pose token:
+
+- ``"moments"`` (default): per anchor, with ``u`` a point's offset from its anchor in units of
+  ``patch_offset`` (``|u| <= 1``), the nearest point's ``u`` and ``|u|`` (``0`` and ``1`` when none
+  is in reach), the share of the ``patch_points`` within reach, the mean ``u`` and the six entries
+  of the mean ``u u^T``: where the nearest surface is, how much of it there is, where it lies and
+  how it runs (a wall's second moment is flat across its normal). ``14 A`` numbers, then a
+  two-layer MLP. It costs a few multiplications per point, so the sampler can afford it for every
+  pose at every step.
+- ``"pointnet"``: a shared two-layer PointNet over each point's position in the pose's frame and
+  its anchor's one-hot code, max over an anchor's points, then a linear layer: more general, and
+  an order of magnitude dearer (a 32-candidate, 6-slot sampling step pays the MLP on 12288 points).
+
+Either way the last layer starts at zero, so a model trained without patches can switch them on
+and compute the same function at its first step (:data:`comok.policy.config.EXTENSIONS`).
 
 Shapes: points ``(B, P, 3)``, valid ``(B, P)``, poses ``(B, N, L, 4, 4)`` -> ``(B, N, L, W)``.
 
 The nearest points are found exactly either way: on the CPU by a k-d tree per scene (SciPy's,
-when installed: the queries then cost a few hundred distance evaluations each instead of one per
-point), elsewhere by ``topk`` over all distances. The choice of points is not differentiated.
+when installed; built once per scene by :class:`CloudIndex` and reused by every sampling step),
+elsewhere by ``topk`` over all distances. The choice of points is not differentiated.
 """
 
 from __future__ import annotations
+
+from typing import Any
 
 import numpy as np
 import torch
@@ -39,18 +53,64 @@ except ImportError:  # pragma: no cover - scipy is installed with the sim extra
 ANCHORS = ((0.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, -1.0, 0.0), (0.0, 0.0, -1.0))
 """Anchor directions in the pose's frame, in units of ``patch_offset``: origin, +y, -y, -z."""
 
+ENCODERS = ("moments", "pointnet")
+"""Valid ``PolicyConfig.patch_encoder`` values."""
+
 HIDDEN = 64
 """Width of the patch PointNet."""
 
+MOMENTS = 14
+"""Numbers per anchor of the ``"moments"`` encoder: nearest u (3), |u| (1), share (1), mean u (3), mean u u^T (6)."""
+
+
+class CloudIndex:
+    """A batch of clouds ``points (B, P, 3)`` with ``valid (B, P)``, ready for nearest-point
+    queries (:meth:`nearest_within`). ``tree``: build a k-d tree per scene where that applies
+    (CPU, SciPy installed); otherwise queries take ``topk`` over all distances."""
+
+    def __init__(self, points: torch.Tensor, valid: torch.Tensor, tree: bool = True) -> None:
+        self.points, self.valid = points, valid
+        self.trees: list[tuple[Any, np.ndarray]] | None = None
+        if tree and cKDTree is not None and points.device.type == "cpu":
+            p_all, ok_all = points.detach().numpy().astype(np.float64), valid.numpy()
+            self.trees = []
+            for b in range(points.shape[0]):
+                keep = np.flatnonzero(ok_all[b])
+                self.trees.append((cKDTree(p_all[b, keep]) if len(keep) else None, keep))
+
+    def nearest_within(self, queries: torch.Tensor, k: int, radius: float) -> tuple[torch.Tensor, torch.Tensor]:
+        """Indices ``(B, Q, k)`` into the points of the ``k`` valid points nearest to each of
+        ``queries (B, Q, 3)``, nearest first, and whether each lies within ``radius`` (entries
+        that do not are placeholders, index 0). Both paths give the same neighbours up to ties
+        in distance."""
+        if self.trees is None:
+            d2 = torch.cdist(queries, self.points).square()  # (B, Q, P)
+            d2 = d2.masked_fill(~self.valid[:, None, :], float("inf"))
+            near_d2, idx = torch.topk(d2, k, dim=-1, largest=False)
+            within = near_d2 <= radius**2  # inf (invalid points) is never within
+            return torch.where(within, idx, 0), within
+        B, Q = queries.shape[:2]
+        picks = np.zeros((B, Q, k), np.int64)
+        found = np.zeros((B, Q, k), bool)
+        q_all = queries.detach().numpy().astype(np.float64)
+        for b, (tree, keep) in enumerate(self.trees):
+            if tree is None:
+                continue
+            # the bound is inclusive of radius, like the dense path's <=
+            dist, j = tree.query(q_all[b], k=k, distance_upper_bound=np.nextafter(radius, np.inf))
+            dist, j = dist.reshape(Q, k), j.reshape(Q, k)
+            found[b] = np.isfinite(dist)
+            picks[b] = np.where(found[b], keep[np.minimum(j, len(keep) - 1)], 0)
+        return torch.from_numpy(picks), torch.from_numpy(found)
+
 
 def gather_patches(
-    points: torch.Tensor, valid: torch.Tensor, T: torch.Tensor, anchors: torch.Tensor, k: int, radius: float
+    cloud: CloudIndex, T: torch.Tensor, anchors: torch.Tensor, k: int, radius: float
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """The nearest points to each pose's anchors, in the pose's frame.
 
     Args:
-        points: ``(B, P, 3)``; valid: ``(B, P)`` bool (others are never picked).
-        T: ``(B, N, L, 4, 4)`` poses; anchors: ``(A, 3)`` in the pose's frame.
+        cloud: the scenes' points; T: ``(B, N, L, 4, 4)`` poses; anchors: ``(A, 3)`` in the pose's frame.
         k: points per anchor; radius: points farther than this from their anchor are masked.
 
     Returns:
@@ -60,74 +120,61 @@ def gather_patches(
     A = anchors.shape[0]
     R, t = T[..., :3, :3], T[..., :3, 3]
     world = t[..., None, :] + torch.einsum("bnlij,aj->bnlai", R, anchors)  # (B, N, L, A, 3)
-    k = min(k, points.shape[1])
-    idx, within = nearest_within(points, valid, world.reshape(B, N * L * A, 3), k, radius)  # (B, Q, k)
-    picked = torch.gather(points, 1, idx.reshape(B, -1)[..., None].expand(-1, -1, 3)).reshape(B, N, L, A, k, 3)
-    local = torch.einsum("bnlji,bnlakj->bnlaki", R, picked - t[..., None, None, :])
+    k = min(k, cloud.points.shape[1])
+    idx, within = cloud.nearest_within(world.reshape(B, N * L * A, 3), k, radius)  # (B, Q, k)
+    picked = torch.gather(cloud.points, 1, idx.reshape(B, -1)[..., None].expand(-1, -1, 3))
+    local = torch.einsum("bnlji,bnlakj->bnlaki", R, picked.reshape(B, N, L, A, k, 3) - t[..., None, None, :])
     return local, within.reshape(B, N, L, A, k)
 
 
-def nearest_within(
-    points: torch.Tensor, valid: torch.Tensor, queries: torch.Tensor, k: int, radius: float, tree: bool = True
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """Indices ``(B, Q, k)`` into ``points (B, P, 3)`` of the ``k`` valid points nearest to each
-    of ``queries (B, Q, 3)``, nearest first, and whether each lies within ``radius`` (entries
-    that do not are placeholders, index 0). ``tree``: use the k-d tree where it applies (CPU,
-    SciPy installed); both paths give the same neighbours up to ties in distance."""
-    if tree and cKDTree is not None and points.device.type == "cpu":
-        return _nearest_tree(points, valid, queries, k, radius)
-    d2 = torch.cdist(queries, points).square()  # (B, Q, P)
-    d2 = d2.masked_fill(~valid[:, None, :], float("inf"))
-    near_d2, idx = torch.topk(d2, k, dim=-1, largest=False)
-    within = near_d2 <= radius**2  # inf (invalid points) is never within
-    return torch.where(within, idx, 0), within
-
-
-def _nearest_tree(
-    points: torch.Tensor, valid: torch.Tensor, queries: torch.Tensor, k: int, radius: float
-) -> tuple[torch.Tensor, torch.Tensor]:
-    B, Q = queries.shape[:2]
-    idx = np.zeros((B, Q, k), np.int64)
-    within = np.zeros((B, Q, k), bool)
-    p_all, q_all, ok_all = (t.detach().cpu().numpy() for t in (points, queries, valid))
-    for b in range(B):
-        keep = np.flatnonzero(ok_all[b])
-        if len(keep) == 0:
-            continue
-        # float64 distances, like cdist's on float64 input; the bound is inclusive of radius
-        dist, j = cKDTree(p_all[b, keep].astype(np.float64)).query(
-            q_all[b].astype(np.float64), k=k, distance_upper_bound=np.nextafter(radius, np.inf)
-        )
-        dist, j = dist.reshape(Q, k), j.reshape(Q, k)
-        found = np.isfinite(dist)
-        idx[b] = np.where(found, keep[np.minimum(j, len(keep) - 1)], 0)
-        within[b] = found
-    return torch.from_numpy(idx).to(points.device), torch.from_numpy(within).to(points.device)
+def patch_moments(local: torch.Tensor, mask: torch.Tensor, anchors: torch.Tensor, offset: float) -> torch.Tensor:
+    """``(..., A, k, 3)``, ``(..., A, k)`` -> ``(..., A, MOMENTS)``: the ``"moments"`` encoder's numbers
+    (module docstring). Points come nearest first, so the nearest in reach is the first."""
+    u = (local - anchors[:, None, :]) / offset
+    w = mask.to(u.dtype)[..., None]  # (..., A, k, 1)
+    n = w.sum(-2)  # (..., A, 1)
+    first = mask[..., :1, None].to(u.dtype)  # the nearest is in reach
+    nearest = u[..., 0, :] * first[..., 0, :]
+    dist = torch.where(first[..., 0, :] > 0, nearest.norm(dim=-1, keepdim=True), torch.ones_like(n))
+    mean = (u * w).sum(-2) / n.clamp(min=1.0)
+    i, j = torch.triu_indices(3, 3)
+    second = ((u[..., i] * u[..., j]) * w).sum(-2) / n.clamp(min=1.0)
+    return torch.cat((nearest, dist, n / mask.shape[-1], mean, second), dim=-1)
 
 
 class PosePatchEncoder(nn.Module):
-    """PointNet over each pose's anchor patches (see the module docstring)."""
+    """Each pose's anchor patches -> one ``(B, N, L, W)`` term of its token (module docstring)."""
 
     anchors: torch.Tensor
 
-    def __init__(self, width: int, points: int, offset: float) -> None:
+    def __init__(self, width: int, points: int, offset: float, encoder: str = "moments") -> None:
         super().__init__()
-        self.points, self.offset = points, offset
+        self.points, self.offset, self.encoder = points, offset, encoder
         self.register_buffer("anchors", torch.tensor(ANCHORS) * offset, persistent=False)
         A = len(ANCHORS)
-        self.point_net = nn.Sequential(nn.Linear(3 + A, HIDDEN), nn.GELU(), nn.Linear(HIDDEN, HIDDEN), nn.GELU())
-        self.out = nn.Linear(A * HIDDEN, width)
+        self.point_net: nn.Sequential | None = None
+        self.moments_in: nn.Sequential | None = None
+        if encoder == "pointnet":
+            self.point_net = nn.Sequential(nn.Linear(3 + A, HIDDEN), nn.GELU(), nn.Linear(HIDDEN, HIDDEN), nn.GELU())
+            self.out = nn.Linear(A * HIDDEN, width)
+        else:
+            self.moments_in = nn.Sequential(nn.Linear(A * MOMENTS, width), nn.GELU())
+            self.out = nn.Linear(width, width)
         nn.init.zeros_(self.out.weight)  # zero start: a warm start computes the same function
         nn.init.zeros_(self.out.bias)
 
-    def forward(self, points: torch.Tensor, valid: torch.Tensor, T: torch.Tensor) -> torch.Tensor:
-        local, mask = gather_patches(points, valid, T, self.anchors, self.points, self.offset)
-        A, k = mask.shape[-2:]
-        code = torch.eye(A, dtype=local.dtype, device=local.device)[:, None, :].expand(A, k, A)
-        feats = self.point_net(torch.cat((local / self.offset, code.expand(*local.shape[:-1], A)), dim=-1))
-        # max over an anchor's points; the GELU output is > -0.17, so a masked point (-1) never wins
-        # over a real one, and an anchor with no point within reach reads zero
-        feats = feats.masked_fill(~mask[..., None], -1.0).amax(dim=-2)
-        feats = torch.where(mask.any(-1, keepdim=True), feats, torch.zeros_like(feats))
-        out: torch.Tensor = self.out(feats.flatten(-2))
+    def forward(self, cloud: CloudIndex, T: torch.Tensor) -> torch.Tensor:
+        local, mask = gather_patches(cloud, T, self.anchors, self.points, self.offset)
+        if self.moments_in is not None:
+            feats = self.moments_in(patch_moments(local, mask, self.anchors, self.offset).flatten(-2))
+        else:
+            assert self.point_net is not None
+            A = mask.shape[-2]
+            code = torch.eye(A, dtype=local.dtype, device=local.device)[:, None, :].expand(*local.shape[:-1], A)
+            per_point = self.point_net(torch.cat((local / self.offset, code), dim=-1))
+            # max over an anchor's points; the GELU output is > -0.17, so a masked point (-1) never
+            # wins over a real one, and an anchor with no point within reach reads zero
+            per_anchor = per_point.masked_fill(~mask[..., None], -1.0).amax(dim=-2)
+            feats = torch.where(mask.any(-1, keepdim=True), per_anchor, torch.zeros_like(per_anchor)).flatten(-2)
+        out: torch.Tensor = self.out(feats)
         return out
