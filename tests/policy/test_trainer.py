@@ -210,12 +210,15 @@ def test_configs_in_the_repository_load(name: str) -> None:
     cfg = load_run_config(Path(__file__).parents[2] / "configs" / name)  # validates every section
     # what docs/policy.md says of them
     assert cfg.policy.pose_fourier == name.startswith("finetune")
-    canonical = ("finetune_canonical.json", "finetune_grasp.json")
+    patched = ("finetune_patch.json", "finetune_patch_pointnet.json")
+    canonical = ("finetune_canonical.json", "finetune_grasp.json", *patched)
     later = ("finetune_keypoint.json", "finetune_rotation.json", "finetune_relative.json", *canonical)
     assert (cfg.train.affordance_weight > 1) == (name in later)
     assert {"finetune_rotation.json": 0.5, "finetune_relative.json": 0.25}.get(name, 1.0) == cfg.policy.rotation_power
     assert cfg.policy.relative_attention == (name == "finetune_relative.json")
     assert cfg.policy.canonical_yaw == (name in canonical)
+    assert cfg.policy.pose_patch == (name in patched)
+    assert cfg.policy.patch_encoder == ("pointnet" if name == "finetune_patch_pointnet.json" else "moments")
 
 
 def test_denoising_report_of_a_run(
