@@ -149,7 +149,7 @@ class PosePatchEncoder(nn.Module):
 
     def __init__(self, width: int, points: int, offset: float, encoder: str = "moments") -> None:
         super().__init__()
-        self.points, self.offset, self.encoder = points, offset, encoder
+        self.points, self.offset = points, offset
         self.register_buffer("anchors", torch.tensor(ANCHORS) * offset, persistent=False)
         A = len(ANCHORS)
         self.point_net: nn.Sequential | None = None
