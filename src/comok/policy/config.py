@@ -9,10 +9,12 @@ from dataclasses import dataclass
 from typing import Any
 
 from comok.errors import InvalidInputError
-from comok.policy.patches import ENCODERS
 
 TEXT_DIM = 384
 """Width of the frozen sentence embeddings (all-MiniLM-L6-v2)."""
+
+PATCH_ENCODERS = ("moments", "pointnet")
+"""Valid ``PolicyConfig.patch_encoder`` values (:mod:`comok.policy.patches`)."""
 
 
 @dataclass(frozen=True)
@@ -141,9 +143,9 @@ class PolicyConfig:
             raise InvalidInputError("policy.rotation_power", f"must be in (0, 1], got {self.rotation_power!r}")
         if not (math.isfinite(self.patch_offset) and self.patch_offset > 0):
             raise InvalidInputError("policy.patch_offset", f"must be > 0, got {self.patch_offset!r}")
-        if self.patch_encoder not in ENCODERS:
+        if self.patch_encoder not in PATCH_ENCODERS:
             raise InvalidInputError(
-                "policy.patch_encoder", f"unknown encoder {self.patch_encoder!r}", f"valid: {list(ENCODERS)}"
+                "policy.patch_encoder", f"unknown encoder {self.patch_encoder!r}", f"valid: {list(PATCH_ENCODERS)}"
             )
         if not 0 < self.s_min < 1:
             raise InvalidInputError("policy.s_min", f"must be in (0, 1), got {self.s_min!r}")

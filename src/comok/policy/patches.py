@@ -39,28 +39,32 @@ elsewhere by ``topk`` over all distances. The choice of points is not differenti
 
 from __future__ import annotations
 
+import functools
 from typing import Any
 
 import numpy as np
 import torch
 from torch import nn
 
-try:  # the k-d tree is the sim extra's; without it the CPU takes the dense path
-    from scipy.spatial import cKDTree
-except ImportError:  # pragma: no cover - scipy is installed with the sim extra
-    cKDTree = None
-
 ANCHORS = ((0.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, -1.0, 0.0), (0.0, 0.0, -1.0))
 """Anchor directions in the pose's frame, in units of ``patch_offset``: origin, +y, -y, -z."""
-
-ENCODERS = ("moments", "pointnet")
-"""Valid ``PolicyConfig.patch_encoder`` values."""
 
 HIDDEN = 64
 """Width of the patch PointNet."""
 
 MOMENTS = 14
 """Numbers per anchor of the ``"moments"`` encoder: nearest u (3), |u| (1), share (1), mean u (3), mean u u^T (6)."""
+
+
+@functools.cache
+def _kd_tree() -> Any:
+    """SciPy's ``cKDTree``, or None without SciPy (the sim extra's). Imported on first use, so
+    that loading the network's config or a model without patches does not import SciPy."""
+    try:
+        from scipy.spatial import cKDTree
+    except ImportError:  # pragma: no cover - scipy is installed with the sim extra
+        return None
+    return cKDTree
 
 
 class CloudIndex:
@@ -71,12 +75,13 @@ class CloudIndex:
     def __init__(self, points: torch.Tensor, valid: torch.Tensor, tree: bool = True) -> None:
         self.points, self.valid = points, valid
         self.trees: list[tuple[Any, np.ndarray]] | None = None
-        if tree and cKDTree is not None and points.device.type == "cpu":
+        kd_tree = _kd_tree() if tree and points.device.type == "cpu" else None
+        if kd_tree is not None:
             p_all, ok_all = points.detach().numpy().astype(np.float64), valid.numpy()
             self.trees = []
             for b in range(points.shape[0]):
                 keep = np.flatnonzero(ok_all[b])
-                self.trees.append((cKDTree(p_all[b, keep]) if len(keep) else None, keep))
+                self.trees.append((kd_tree(p_all[b, keep]) if len(keep) else None, keep))
 
     def nearest_within(self, queries: torch.Tensor, k: int, radius: float) -> tuple[torch.Tensor, torch.Tensor]:
         """Indices ``(B, Q, k)`` into the points of the ``k`` valid points nearest to each of
@@ -133,12 +138,12 @@ def patch_moments(local: torch.Tensor, mask: torch.Tensor, anchors: torch.Tensor
     u = (local - anchors[:, None, :]) / offset
     w = mask.to(u.dtype)[..., None]  # (..., A, k, 1)
     n = w.sum(-2)  # (..., A, 1)
-    first = mask[..., :1, None].to(u.dtype)  # the nearest is in reach
-    nearest = u[..., 0, :] * first[..., 0, :]
-    dist = torch.where(first[..., 0, :] > 0, nearest.norm(dim=-1, keepdim=True), torch.ones_like(n))
-    mean = (u * w).sum(-2) / n.clamp(min=1.0)
+    in_reach = mask[..., :1]  # (..., A, 1): the nearest is in reach
+    nearest = u[..., 0, :] * in_reach
+    dist = torch.where(in_reach, nearest.norm(dim=-1, keepdim=True), torch.ones_like(n))
+    per = n.clamp(min=1.0)  # an empty patch's sums are 0, and stay 0
     i, j = torch.triu_indices(3, 3)
-    second = ((u[..., i] * u[..., j]) * w).sum(-2) / n.clamp(min=1.0)
+    mean, second = (u * w).sum(-2) / per, ((u[..., i] * u[..., j]) * w).sum(-2) / per
     return torch.cat((nearest, dist, n / mask.shape[-1], mean, second), dim=-1)
 
 
