@@ -264,6 +264,26 @@ def test_relative_attention_matches_per_pair_keys_and_values() -> None:
     assert torch.allclose(attn(x, mem, allowed, rel=rel2), got, atol=1e-10)
 
 
+def test_unfused_attention_equals_the_fused_kernel() -> None:
+    """``fused=False`` (the decoder's self-attention) computes the fused kernel's values, per-query
+    masks included, and masked keys get no weight."""
+    from comok.policy.layers import Attention
+
+    torch.manual_seed(0)
+    fused = Attention(16, 2).double()
+    plain = Attention(16, 2, fused=False).double()
+    plain.load_state_dict(fused.state_dict())
+    x, mem = torch.randn(3, 5, 16, dtype=torch.float64), torch.randn(3, 7, 16, dtype=torch.float64)
+    allowed = torch.rand(3, 5, 7) < 0.6
+    allowed[..., 0] = True  # every query may look at some key
+    got = plain(x, mem, allowed)
+    assert torch.allclose(got, fused(x, mem, allowed), atol=1e-12)
+    mem2 = mem.clone()
+    mem2[:, 3:] = 50.0
+    allowed[..., 3:] = False
+    assert torch.allclose(plain(x, mem2, allowed), plain(x, mem, allowed), atol=1e-12)
+
+
 def test_relative_attention_starts_as_the_model_without_it(reference: Reference) -> None:
     from comok.policy.trainer import load_extended
 

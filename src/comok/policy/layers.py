@@ -18,11 +18,19 @@ class Attention(nn.Module):
     ``W_v rel`` to its value. Both projections start at zero, so the layer first computes plain
     attention. Per head this costs ``q W_k`` once per query (``F`` wide) and one ``Lq x Lk x F``
     contraction each for the logits and the read-out; no ``Lq x Lk x width`` tensor is formed.
+
+    ``fused=False`` computes the attention as two matmuls and a softmax instead of PyTorch's fused
+    kernel. For many tiny sequences (the decoder's self-attention: 32 chains of a few pose
+    tokens) that is the faster one on a CPU: the fused kernel's per-(batch, head) blocks cost more
+    in thread scheduling than they compute (0.71 ms against 0.20 ms for 32 x 4 heads of 6 tokens
+    with 2 threads); for one long sequence the fused kernel wins. Both give the same values up to
+    rounding, and neither is defined for a query that may look at no key.
     """
 
-    def __init__(self, width: int, heads: int, relative_dim: int = 0) -> None:
+    def __init__(self, width: int, heads: int, relative_dim: int = 0, fused: bool = True) -> None:
         super().__init__()
         self.heads = heads
+        self.fused = fused
         self.q = nn.Linear(width, width)
         self.kv = nn.Linear(width, 2 * width)
         self.out = nn.Linear(width, width)
@@ -56,8 +64,11 @@ class Attention(nn.Module):
         if kv is None:
             assert memory is not None
             kv = self.keys_values(memory)
-        if rel is None or self.rel_k is None or self.rel_v is None:
+        if (rel is None or self.rel_k is None or self.rel_v is None) and self.fused:
             y = functional.scaled_dot_product_attention(q, kv[0], kv[1], attn_mask=allowed[:, None])
+        elif rel is None or self.rel_k is None or self.rel_v is None:
+            logits = (q @ kv[0].transpose(-1, -2)) / math.sqrt(W // h)
+            y = torch.softmax(logits.masked_fill(~allowed[:, None], -math.inf), dim=-1) @ kv[1]
         else:
             d = W // h
             F = rel.shape[-1]
@@ -99,7 +110,7 @@ class DecoderLayer(nn.Module):
     def __init__(self, width: int, heads: int, ratio: int, relative_dim: int = 0) -> None:
         super().__init__()
         self.norm1, self.norm2, self.norm3 = nn.LayerNorm(width), nn.LayerNorm(width), nn.LayerNorm(width)
-        self.self_attn = Attention(width, heads)
+        self.self_attn = Attention(width, heads, fused=False)  # tiny sequences (Attention's docstring)
         self.cross_attn = Attention(width, heads, relative_dim)
         self.mlp = mlp(width, ratio)
 

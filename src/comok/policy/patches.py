@@ -143,8 +143,9 @@ def patch_moments(local: torch.Tensor, mask: torch.Tensor, anchors: torch.Tensor
     dist = torch.where(in_reach, nearest.norm(dim=-1, keepdim=True), torch.ones_like(n))
     per = n.clamp(min=1.0)  # an empty patch's sums are 0, and stay 0
     i, j = torch.triu_indices(3, 3)
-    mean, second = (u * w).sum(-2) / per, ((u[..., i] * u[..., j]) * w).sum(-2) / per
-    return torch.cat((nearest, dist, n / mask.shape[-1], mean, second), dim=-1)
+    # u and the upper triangle of u u^T side by side, so both means are one weighted sum
+    means = (torch.cat((u, u[..., i] * u[..., j]), dim=-1) * w).sum(-2) / per  # (..., A, 9)
+    return torch.cat((nearest, dist, n / mask.shape[-1], means), dim=-1)
 
 
 class PosePatchEncoder(nn.Module):
