@@ -172,14 +172,16 @@ def sample(
         if k == steps - 1:
             T = T0
             break
-        back = tangent_between(T0, T)  # the remaining step, seen from the clean estimate
         # per part (translation, rotation): keep the share sigma_next / sigma of the remaining step,
         # less what fresh noise (eta * sigma_next) replaces; both sigmas come from the schedule, so a
         # rotation power other than 1 anneals the rotation at its own rate
         (sig_t, sig_r), (nxt_t, nxt_r) = (schedule.sigmas(torch.tensor(float(v))) for v in (s, s_next))
         damp = math.sqrt(max(1.0 - eta**2, 0.0))
-        keep = torch.cat((torch.full((3,), damp * float(nxt_t / sig_t)), torch.full((3,), damp * float(nxt_r / sig_r))))
         z = torch.randn(*shape, 6, generator=generator)
-        noise = torch.cat((eta * float(nxt_t) * z[..., :3], eta * float(nxt_r) * z[..., 3:]), -1)
-        T = apply_tangent(T0, keep * back + noise)
+        step = torch.cat((eta * float(nxt_t) * z[..., :3], eta * float(nxt_r) * z[..., 3:]), -1)
+        if damp > 0:  # at eta = 1 nothing of the remaining step is kept, and it need not be computed
+            back = tangent_between(T0, T)  # the remaining step, seen from the clean estimate
+            keep = torch.cat((torch.full((3,), damp * float(nxt_t / sig_t)), torch.full((3,), damp * float(nxt_r / sig_r))))
+            step = keep * back + step
+        T = apply_tangent(T0, step)
     return T
