@@ -181,7 +181,8 @@ def sample(
         step = torch.cat((eta * float(nxt_t) * z[..., :3], eta * float(nxt_r) * z[..., 3:]), -1)
         if damp > 0:  # at eta = 1 nothing of the remaining step is kept, and it need not be computed
             back = tangent_between(T0, T)  # the remaining step, seen from the clean estimate
-            keep = torch.cat((torch.full((3,), damp * float(nxt_t / sig_t)), torch.full((3,), damp * float(nxt_r / sig_r))))
+            keep_t, keep_r = damp * float(nxt_t / sig_t), damp * float(nxt_r / sig_r)
+            keep = torch.cat((torch.full((3,), keep_t), torch.full((3,), keep_r)))
             step = keep * back + step
         T = apply_tangent(T0, step)
     return T
