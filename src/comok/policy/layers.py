@@ -24,7 +24,8 @@ class Attention(nn.Module):
     tokens) that is the faster one on a CPU: the fused kernel's per-(batch, head) blocks cost more
     in thread scheduling than they compute (0.71 ms against 0.20 ms for 32 x 4 heads of 6 tokens
     with 2 threads); for one long sequence the fused kernel wins. Both give the same values up to
-    rounding, and neither is defined for a query that may look at no key.
+    rounding, except for a query that may look at no key: zeros from the fused kernel, NaN here
+    (the decoder's self-attention never has one: every chain has a real slot).
     """
 
     def __init__(self, width: int, heads: int, relative_dim: int = 0, fused: bool = True) -> None:
@@ -66,7 +67,7 @@ class Attention(nn.Module):
             kv = self.keys_values(memory)
         if (rel is None or self.rel_k is None or self.rel_v is None) and self.fused:
             y = functional.scaled_dot_product_attention(q, kv[0], kv[1], attn_mask=allowed[:, None])
-        elif rel is None or self.rel_k is None or self.rel_v is None:
+        elif rel is None or self.rel_k is None or self.rel_v is None:  # unfused (class docstring)
             logits = (q @ kv[0].transpose(-1, -2)) / math.sqrt(W // h)
             y = torch.softmax(logits.masked_fill(~allowed[:, None], -math.inf), dim=-1) @ kv[1]
         else:
