@@ -210,7 +210,7 @@ def test_configs_in_the_repository_load(name: str) -> None:
     cfg = load_run_config(Path(__file__).parents[2] / "configs" / name)  # validates every section
     # what docs/policy.md says of them
     assert cfg.policy.pose_fourier == name.startswith("finetune")
-    patched = ("finetune_patch.json", "finetune_patch_pointnet.json")
+    patched = ("finetune_patch.json", "finetune_patch_pointnet.json", "finetune_patch_grasp.json")
     canonical = ("finetune_canonical.json", "finetune_grasp.json", *patched)
     later = ("finetune_keypoint.json", "finetune_rotation.json", "finetune_relative.json", *canonical)
     assert (cfg.train.affordance_weight > 1) == (name in later)
