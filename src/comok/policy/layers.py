@@ -65,22 +65,30 @@ class Attention(nn.Module):
         if kv is None:
             assert memory is not None
             kv = self.keys_values(memory)
-        if (rel is None or self.rel_k is None or self.rel_v is None) and self.fused:
+        d = W // h
+        relative = rel is not None and self.rel_k is not None and self.rel_v is not None
+        if not relative and self.fused:
             y = functional.scaled_dot_product_attention(q, kv[0], kv[1], attn_mask=allowed[:, None])
-        elif rel is None or self.rel_k is None or self.rel_v is None:  # unfused (class docstring)
-            logits = (q @ kv[0].transpose(-1, -2)) / math.sqrt(W // h)
-            y = torch.softmax(logits.masked_fill(~allowed[:, None], -math.inf), dim=-1) @ kv[1]
+        elif not relative:  # unfused (class docstring)
+            y = masked_softmax(q @ kv[0].transpose(-1, -2) / math.sqrt(d), allowed) @ kv[1]
         else:
-            d = W // h
+            assert rel is not None and self.rel_k is not None and self.rel_v is not None
             F = rel.shape[-1]
             # q . (k + W_k rel) = q . k + (W_k^T q) . rel, per head
             q_rel = torch.einsum("bhqd,hdf->bhqf", q, self.rel_k.weight.view(h, d, F))
-            logits = (q @ kv[0].transpose(-1, -2) + torch.einsum("bhqf,bqkf->bhqk", q_rel, rel)) / math.sqrt(d)
-            weights = torch.softmax(logits.masked_fill(~allowed[:, None], -math.inf), dim=-1)
+            weights = masked_softmax(
+                (q @ kv[0].transpose(-1, -2) + torch.einsum("bhqf,bqkf->bhqk", q_rel, rel)) / math.sqrt(d), allowed
+            )
             read = torch.einsum("bhqk,bqkf->bhqf", weights, rel)  # the weighted pair features
             y = weights @ kv[1] + torch.einsum("bhqf,hdf->bhqd", read, self.rel_v.weight.view(h, d, F))
         out: torch.Tensor = self.out(y.transpose(1, 2).reshape(B, Lq, W))
         return out
+
+
+def masked_softmax(logits: torch.Tensor, allowed: torch.Tensor) -> torch.Tensor:
+    """Attention weights ``(B, heads, Lq, Lk)`` from ``logits``; no weight where ``allowed (B, 1 or
+    Lq, Lk)`` is False."""
+    return torch.softmax(logits.masked_fill(~allowed[:, None], -math.inf), dim=-1)
 
 
 def mlp(width: int, ratio: int) -> nn.Sequential:
