@@ -16,6 +16,7 @@ from comok.policy.diffusion import (
     add_noise,
     apply_tangent,
     denormalise,
+    from_vectors,
     normalise,
     sample,
     tangent_between,
@@ -54,7 +55,7 @@ def test_levels_and_validation() -> None:
     with pytest.raises(InvalidInputError, match="s_min"):
         NoiseSchedule(s_min=2.0)
     with pytest.raises(InvalidInputError, match="eta"):
-        sample(lambda T, s: torch.zeros(*T.shape[:-2], 6), (2,), SCHEDULE, eta=2.0)
+        sample(lambda T, s: T, (2,), SCHEDULE, eta=2.0)
 
 
 @pytest.mark.parametrize("power", [1.0, 0.5])
@@ -68,7 +69,8 @@ def test_exact_denoiser_of_one_pose_converges_onto_it(power: float) -> None:
         return normalise(tangent_between(T, target.expand_as(T)), s, schedule)
 
     for eta in (0.0, 0.5, 1.0):
-        out = sample(exact, (32,), schedule, steps=8, eta=eta, generator=torch.Generator().manual_seed(2))
+        gen = torch.Generator().manual_seed(2)
+        out = sample(from_vectors(exact, schedule), (32,), schedule, steps=8, eta=eta, generator=gen)
         assert float(se3.translation_distance(out, target).max()) < 1e-5
         assert float(se3.rotation_distance(out, target).max()) < 1e-4
 
@@ -108,7 +110,7 @@ def test_sampler_recovers_every_mode_of_a_mixture() -> None:
         opt.step()
         sched.step()
     model.eval()
-    out = sample(model, (400,), SCHEDULE, steps=16, generator=torch.Generator().manual_seed(5))
+    out = sample(from_vectors(model, SCHEDULE), (400,), SCHEDULE, steps=16, generator=torch.Generator().manual_seed(5))
     dt = se3.translation_distance(out[:, None], centres[None])  # (400, 4)
     dr = se3.rotation_distance(out[:, None], centres[None])
     nearest = (dt + dr).argmin(dim=1)

@@ -477,3 +477,30 @@ def test_canonical_yaw_makes_the_model_invariant_to_turning_the_scene(reference:
     v2 = run(m, x2, T2, s)
     assert not torch.allclose(v2[..., 3:], v[..., 3:], atol=1e-3)
     assert_padding_invisible(canon, x, T, s)
+
+
+@pytest.mark.parametrize(
+    "options",
+    [{}, {"canonical_yaw": True}, {"canonical_yaw": True, "region_shape": True, "pose_patch": True}],
+    ids=["plain", "canonical", "canonical-body-patch"],
+)
+def test_clean_estimate_is_the_step_of_the_denoising_vector(reference: Reference, options: dict[str, bool]) -> None:
+    """What the sampler steps from, ``estimate``, is ``T (+) sigma v`` of ``denoise`` without the
+    log / exp round trip of the rotation: the same poses up to rounding, in double precision."""
+    from comok.policy.diffusion import apply_tangent, denormalise
+
+    _, x, _, s, _ = reference
+    # poses made in double precision: a float32 rotation is orthonormal only to 1e-7, and the
+    # log / exp round trip would project it
+    Td = se3.random_se3(B, N, L, translation_std=0.5, generator=torch.Generator().manual_seed(3), dtype=torch.float64)
+    m = model(replace(TINY, **options)).double()
+    if m.out_body is not None:  # switch on the pose-frame head, which starts at zero
+        torch.nn.init.normal_(m.out_body.weight, std=0.1)
+    with torch.no_grad():
+        memory = m.encode(replace(x, points=x.points.double(), task_text=x.task_text.double(),
+                                  stage_text=x.stage_text.double()))  # fmt: skip
+        sd = s.double()
+        step = denormalise(m.denoise(memory, Td, sd), sd[..., None].expand(B, N, L), m.schedule)
+        T0 = m.estimate(memory, Td, sd)
+    assert torch.allclose(T0, apply_tangent(Td, step), atol=1e-9)
+    assert not torch.allclose(T0, Td, atol=1e-3)  # the network did move the poses

@@ -51,6 +51,12 @@ SIGMA_R_MAX = math.pi  # [rad]
 Denoiser = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
 """``f(T (..., 4, 4), s (...)) -> v (..., 6)``: the denoising vector at noise level ``s``."""
 
+CleanEstimate = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
+"""``f(T (..., 4, 4), s (...)) -> T0 (..., 4, 4)``: the clean poses estimated at level ``s``,
+``T (+) sigma(s) v`` (:func:`from_vectors`); what :func:`sample` steps from. A network that
+estimates the clean rotation itself can give it directly
+(:meth:`comok.policy.model.ComokPolicy.estimate`), which skips a log and an exp per step."""
+
 
 @dataclass(frozen=True)
 class NoiseSchedule:
@@ -106,14 +112,20 @@ def tangent_between(T_from: torch.Tensor, T_to: torch.Tensor) -> torch.Tensor:
 
 
 def add_noise(
-    T0: torch.Tensor, s: torch.Tensor, schedule: NoiseSchedule, generator: torch.Generator | None = None
+    T0: torch.Tensor,
+    s: torch.Tensor,
+    schedule: NoiseSchedule,
+    generator: torch.Generator | None = None,
+    n: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Noisy poses and the regression target for clean poses ``T0 (..., 4, 4)`` at levels ``s (...)``.
 
+    ``n (..., 6)``: the standard normal noise, drawn from ``generator`` when not given.
     Returns ``(T_s (..., 4, 4), target (..., 6))``; see the module docstring.
     """
     sigma_t, sigma_r = schedule.sigmas(s)
-    n = torch.randn(*T0.shape[:-2], 6, generator=generator, dtype=T0.dtype)
+    if n is None:
+        n = torch.randn(*T0.shape[:-2], 6, generator=generator, dtype=T0.dtype)
     scaled = torch.cat((sigma_t[..., None] * n[..., :3], sigma_r[..., None] * n[..., 3:]), dim=-1)
     T_s = apply_tangent(T0, scaled)
     return T_s, normalise(tangent_between(T_s, T0), s, schedule)
@@ -142,9 +154,18 @@ def sample_prior(
     return T
 
 
+def from_vectors(denoiser: Denoiser, schedule: NoiseSchedule) -> CleanEstimate:
+    """The clean estimate ``T (+) denormalise(denoiser(T, s))`` of a vector denoiser."""
+
+    def estimate(T: torch.Tensor, s: torch.Tensor) -> torch.Tensor:
+        return apply_tangent(T, denormalise(denoiser(T, s), s, schedule))
+
+    return estimate
+
+
 @torch.no_grad()
 def sample(
-    denoiser: Denoiser,
+    estimate: CleanEstimate,
     shape: tuple[int, ...],
     schedule: NoiseSchedule,
     steps: int = 16,
@@ -155,7 +176,8 @@ def sample(
     """Run the reverse process for poses of ``shape`` (e.g. ``(candidates, tokens)``); ``(*shape, 4, 4)``.
 
     Args:
-        denoiser: The network, ``f(T, s) -> normalised denoising vector``.
+        estimate: The network's clean poses, ``f(T, s) -> T0`` (:data:`CleanEstimate`; wrap a
+            vector denoiser with :func:`from_vectors`).
         steps: Network evaluations.
         eta: 0 for the deterministic sampler, up to 1 for fresh noise at every step.
         T_init: Start here instead of the prior (e.g. a partially known chain).
@@ -166,9 +188,7 @@ def sample(
     T = sample_prior(shape, schedule, generator) if T_init is None else T_init.clone()
     for k in range(steps):
         s, s_next = levels[k], levels[k + 1]
-        s_b = torch.full(shape, float(s))
-        v = denormalise(denoiser(T, s_b), s_b, schedule)
-        T0 = apply_tangent(T, v)
+        T0 = estimate(T, torch.full(shape, float(s)))
         if k == steps - 1:
             T = T0
             break

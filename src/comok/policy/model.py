@@ -155,6 +155,29 @@ def pose_features(T: torch.Tensor) -> torch.Tensor:
     return torch.cat((T[..., :3, 3], R[..., :, 0], R[..., :, 1]), dim=-1)
 
 
+def clean_estimate(
+    T: torch.Tensor,
+    sigma_r: torch.Tensor,
+    f_t: torch.Tensor,
+    f_r: torch.Tensor,
+    sigma_data: float,
+    body: torch.Tensor | None = None,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The network's raw outputs read as ``(f (..., 3), R0_hat (..., 3, 3))``: the normalised
+    translation step and the clean-rotation estimate of :func:`denoising_vector`, before the
+    rotation becomes a tangent vector."""
+    R_s = T[..., :3, :3]
+    sigma = sigma_r[..., None, None].to(T.dtype)  # (B, N, 1, 1) against (B, N, L, 6)
+    denom = torch.sqrt(sigma**2 + sigma_data**2)
+    c_out = sigma * sigma_data / denom
+    six = (sigma_data**2 / denom**2) * rotmat_to_rot6d(R_s) + c_out * f_r
+    R0_hat = rot6d_to_rotmat(six)
+    if body is not None:
+        R0_hat = R0_hat @ so3_exp(c_out * body[..., 3:])
+        f_t = f_t + (R_s @ body[..., :3, None])[..., 0]
+    return f_t, R0_hat
+
+
 def denoising_vector(
     T: torch.Tensor,
     sigma_r: torch.Tensor,
@@ -182,16 +205,13 @@ def denoising_vector(
     frame ("the slot runs 30 deg to my left"), and so is the step it implies; the world-frame
     outputs would need it multiplied by the pose's rotation first.
     """
-    R_s = T[..., :3, :3]
-    sigma = sigma_r[..., None, None].to(T.dtype)  # (B, N, 1, 1) against (B, N, L, 6)
-    denom = torch.sqrt(sigma**2 + sigma_data**2)
-    c_out = sigma * sigma_data / denom
-    six = (sigma_data**2 / denom**2) * rotmat_to_rot6d(R_s) + c_out * f_r
-    R0_hat = rot6d_to_rotmat(six)
-    if body is not None:
-        R0_hat = R0_hat @ so3_exp(c_out * body[..., 3:])
-        f_t = f_t + (R_s @ body[..., :3, None])[..., 0]
-    v_r = so3_log(R_s.transpose(-1, -2) @ R0_hat) / sigma
+    return as_vector(T, sigma_r, *clean_estimate(T, sigma_r, f_t, f_r, sigma_data, body))
+
+
+def as_vector(T: torch.Tensor, sigma_r: torch.Tensor, f_t: torch.Tensor, R0_hat: torch.Tensor) -> torch.Tensor:
+    """:func:`clean_estimate`'s outputs at poses ``T`` as the normalised vector ``(f_t, log(R_s^T
+    R0_hat) / sigma_r)`` ``(..., 6)``."""
+    v_r = so3_log(T[..., :3, :3].transpose(-1, -2) @ R0_hat) / sigma_r[..., None, None].to(T.dtype)
     return torch.cat((f_t, v_r), dim=-1)
 
 
@@ -348,13 +368,41 @@ class ComokPolicy(nn.Module):
         # poses into the scene's frame, R_c^T T; the rotation part of v is in each pose's own frame
         # and stays, the translation part is a world-frame vector and turns back with R_c
         Rc = turn[:, None, None]  # (B, 1, 1, 3, 3)
-        T_c = T.clone()
-        T_c[..., :3, :] = Rc.transpose(-1, -2) @ T[..., :3, :]
-        v = self.denoise_seen(memory, T_c, s)
+        v = self.denoise_seen(memory, self.into_seen(memory, T), s)
         return torch.cat(((Rc @ v[..., :3, None])[..., 0], v[..., 3:]), dim=-1)
+
+    def estimate(self, memory: SceneMemory, T: torch.Tensor, s: torch.Tensor) -> torch.Tensor:
+        """The clean poses ``T0 (B, N, L, 4, 4)`` the network sees in ``T`` at levels ``s (B, N)``:
+        ``T (+) denormalise(denoise(T, s))`` (:func:`comok.policy.diffusion.apply_tangent`), with
+        the clean rotation taken as estimated instead of through ``exp(log(R^T R0_hat))``, which
+        gives the same rotation up to rounding. What the sampler steps from."""
+        f_t, R0 = self.outputs(memory, self.into_seen(memory, T), s)
+        sigma_t = self.schedule.sigmas(s)[0][..., None, None].to(T.dtype)
+        T0 = T.clone()
+        if memory.canonical is None:
+            T0[..., :3, 3] = T[..., :3, 3] + sigma_t * f_t
+            T0[..., :3, :3] = R0
+        else:  # back into the world: R_c T0_seen
+            Rc = memory.canonical[:, None, None]
+            T0[..., :3, 3] = T[..., :3, 3] + sigma_t * (Rc @ f_t[..., None])[..., 0]
+            T0[..., :3, :3] = Rc @ R0
+        return T0
+
+    def into_seen(self, memory: SceneMemory, T: torch.Tensor) -> torch.Tensor:
+        """World poses ``T (B, N, L, 4, 4)`` in the frame the network sees the scene in, ``R_c^T T``."""
+        if memory.canonical is None:
+            return T
+        T_c = T.clone()
+        T_c[..., :3, :] = memory.canonical[:, None, None].transpose(-1, -2) @ T[..., :3, :]
+        return T_c
 
     def denoise_seen(self, memory: SceneMemory, T: torch.Tensor, s: torch.Tensor) -> torch.Tensor:
         """:meth:`denoise` with poses and vector in the frame the network sees the scene in."""
+        return as_vector(T, self.schedule.sigmas(s)[1], *self.outputs(memory, T, s))
+
+    def outputs(self, memory: SceneMemory, T: torch.Tensor, s: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The network on poses ``T`` seen in the scene's frame: :func:`clean_estimate`'s
+        normalised translation step ``(B, N, L, 3)`` and clean rotations ``(B, N, L, 3, 3)``."""
         N = T.shape[1]
         level = torch.log(s) / math.log(self.cfg.s_min)  # 1 at s_min, 0 at s = 1
         h = (
@@ -380,4 +428,4 @@ class ComokPolicy(nn.Module):
         raw = self.out(h)
         body = None if self.out_body is None else self.out_body(h)
         sigma_r = self.schedule.sigmas(s)[1]
-        return denoising_vector(T, sigma_r, raw[..., :3], raw[..., 3:], self.cfg.rotation_sigma_data, body)
+        return clean_estimate(T, sigma_r, raw[..., :3], raw[..., 3:], self.cfg.rotation_sigma_data, body)

@@ -55,9 +55,6 @@ HIDDEN = 64
 MOMENTS = 14
 """Numbers per anchor of the ``"moments"`` encoder: nearest u (3), |u| (1), share (1), mean u (3), mean u u^T (6)."""
 
-TRIU = torch.triu_indices(3, 3)
-"""Rows and columns of the upper triangle of a 3 x 3 matrix (xx, xy, xz, yy, yz, zz)."""
-
 
 @functools.cache
 def _kd_tree() -> Any:
@@ -145,9 +142,10 @@ def patch_moments(local: torch.Tensor, mask: torch.Tensor, anchors: torch.Tensor
     nearest = u[..., 0, :] * in_reach
     dist = torch.where(in_reach, nearest.norm(dim=-1, keepdim=True), torch.ones_like(n))
     per = n.clamp(min=1.0)  # an empty patch's sums are 0, and stay 0
-    i, j = TRIU
-    # u and the upper triangle of u u^T side by side, so both means are one weighted sum
-    means = (torch.cat((u, u[..., i] * u[..., j]), dim=-1) * w).sum(-2) / per  # (..., A, 9)
+    # u and the upper triangle of u u^T (xx, xy, xz, yy, yz, zz, from slices: cheaper than an
+    # index) side by side, so both means are one weighted sum
+    upper = (u * u[..., :1], u[..., 1:] * u[..., 1:2], u[..., 2:] * u[..., 2:])
+    means = (torch.cat((u, *upper), dim=-1) * w).sum(-2) / per  # (..., A, 9)
     return torch.cat((nearest, dist, n / mask.shape[-1], means), dim=-1)
 
 

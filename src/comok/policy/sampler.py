@@ -82,10 +82,10 @@ def sample_candidates(
     compact = select_slots(memory, slots)
     N = cfg.num_candidates
 
-    def denoiser(T: torch.Tensor, s: torch.Tensor) -> torch.Tensor:
-        return model.denoise(compact, T, s[..., 0])
+    def estimate(T: torch.Tensor, s: torch.Tensor) -> torch.Tensor:
+        return model.estimate(compact, T, s[..., 0])
 
-    T_real = sample(denoiser, (B, N, len(slots)), schedule, cfg.steps, cfg.eta, generator)
+    T_real = sample(estimate, (B, N, len(slots)), schedule, cfg.steps, cfg.eta, generator)
     score = ranking_score(model, compact, T_real, schedule, cfg.rank_levels, generator)
     T = torch.eye(4).expand(B, N, L, 4, 4).clone()
     T[:, :, slots] = T_real
@@ -107,14 +107,11 @@ def ranking_score(
     if K == 0:
         return torch.zeros(B, N)
     w = memory.pose_valid[:, None, :, None].to(T.dtype)
-    noisy, targets, s = [], [], []
-    for level in levels:  # the noise drawn level by level, in order
-        s_k = torch.full((B, N), level)
-        T_s, target = add_noise(T, s_k[..., None].expand(B, N, L), schedule, generator)
-        noisy.append(T_s)
-        targets.append(target)
-        s.append(s_k)
-    # one network call for all levels: the K noisy copies of the candidates side by side, (B, K N)
-    err = (model.denoise(memory, torch.cat(noisy, 1), torch.cat(s, 1)) - torch.cat(targets, 1)) ** 2
+    # the noise drawn level by level, in order; then the K noisy copies of the candidates side by
+    # side, (B, K N), noised and denoised in one call each
+    n = torch.cat([torch.randn(B, N, L, 6, generator=generator, dtype=T.dtype) for _ in levels], 1)
+    s = torch.cat([torch.full((B, N), level) for level in levels], 1)
+    noisy, target = add_noise(T.repeat(1, K, 1, 1, 1), s[..., None].expand(B, K * N, L), schedule, n=n)
+    err = (model.denoise(memory, noisy, s) - target) ** 2
     per = (err * w).sum((-1, -2)) / (6 * w.sum((-1, -2))).clamp(min=1.0)
     return -per.view(B, K, N).mean(1)
