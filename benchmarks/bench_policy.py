@@ -9,7 +9,16 @@ Run: ``.venv/bin/python benchmarks/bench_policy.py [--model DIR] [--threads 2] [
   stage with 2 frames, object stage with 3) through ``--steps`` reverse steps (default: the
   sampler's default, 8, and 12) plus the ranking pass (all its levels in one call); median and
   90th percentile over ``--repeats``;
-- peak memory: the process's peak resident set size [MiB] (``ru_maxrss``).
+- where a sampling's time goes [ms], each part timed alone (medians over ``--repeats``): the
+  scene encoding, one network call of the reverse process (32 chains) and the ranking pass, so
+  that a sampling takes about ``encode + steps * step + ranking`` plus the sampler's own pose
+  arithmetic;
+- peak memory: the process's peak resident set size [MiB] (``ru_maxrss``);
+- the machine's speed at the time, so that runs on different days can be compared (a shared
+  machine's speed varies by a third and more within an hour): the throughput of a matmul shaped
+  like the decoder's (192 x 128 by 128 x 128) [GFLOP/s] and the time of one small elementwise
+  operation (an add of 192 x 6 numbers) [us], the two costs a sampling is made of, measured
+  before and after everything else.
 
 Weights: ``--model`` (default: the shipped model when present, else a fresh network of the
 default configuration; speed does not depend on the weights). Writes ``benchmarks/results/policy.json``.
@@ -31,11 +40,11 @@ import torch
 
 from comok.fileio import atomic_write_text
 from comok.policy.config import PolicyConfig
-from comok.policy.diffusion import NoiseSchedule
+from comok.policy.diffusion import NoiseSchedule, sample_prior
 from comok.policy.model import ComokPolicy, PolicyInputs
 from comok.policy.objective import denoising_loss
 from comok.policy.pointcloud import make_grouping
-from comok.policy.sampler import SamplerConfig, sample_candidates
+from comok.policy.sampler import SamplerConfig, ranking_score, sample_candidates, select_slots
 
 RESULTS = Path(__file__).parent / "results" / "policy.json"
 DEFAULT_MODEL = Path(__file__).parents[1] / "src" / "comok" / "policy" / "default"
@@ -80,6 +89,7 @@ def main() -> None:
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     gen = torch.Generator().manual_seed(0)
+    speed_before = machine_speed()
 
     model_dir = args.model or (DEFAULT_MODEL if (DEFAULT_MODEL / "config.json").is_file() else None)
     if model_dir is not None:
@@ -134,6 +144,7 @@ def main() -> None:
                 "p90_ms": lat[int(0.9 * (len(lat) - 1))],
             }
         )
+    parts = sampling_parts(model, one, args.candidates, args.repeats, gen)
     commit = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True).stdout.strip()
     results: dict[str, Any] = {
         "machine": platform.machine(),
@@ -146,11 +157,58 @@ def main() -> None:
         "train_samples_per_s": args.batch / step_s,
         "grouping_ms_per_sample": grouping_ms,
         "sampling": sampling,
+        "sampling_parts_ms": parts,
+        "machine_speed": {"before": speed_before, "after": machine_speed()},
         "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
     }
     print(json.dumps(results, indent=1))
     RESULTS.parent.mkdir(parents=True, exist_ok=True)
     atomic_write_text(RESULTS, json.dumps(results, indent=1) + "\n")
+
+
+@torch.inference_mode()
+def machine_speed(repeats: int = 2000) -> dict[str, float]:
+    """Decoder-shaped matmul throughput [GFLOP/s] and one small elementwise op [us], medians of
+    ten rounds of ``repeats`` calls each."""
+    x, w, small = torch.randn(192, 128), torch.randn(128, 128), torch.randn(192, 6)
+    gflops, op_us = [], []
+    for _ in range(10):
+        t = time.perf_counter()
+        for _ in range(repeats):
+            x @ w
+        gflops.append(repeats * 2 * 192 * 128 * 128 / (time.perf_counter() - t) / 1e9)
+        t = time.perf_counter()
+        for _ in range(repeats):
+            small + small
+        op_us.append(1e6 * (time.perf_counter() - t) / repeats)
+    return {"matmul_gflops": statistics.median(gflops), "small_op_us": statistics.median(op_us)}
+
+
+@torch.inference_mode()
+def sampling_parts(
+    model: ComokPolicy, one: PolicyInputs, candidates: int, repeats: int, gen: torch.Generator
+) -> dict[str, float]:
+    """Median [ms] of the encoding, one reverse-process network call and the ranking pass."""
+    schedule = NoiseSchedule.for_policy(model.cfg)
+    memory = model.encode(one)
+    slots = memory.pose_valid.any(0).nonzero().flatten()
+    compact = select_slots(memory, slots)
+    T = sample_prior((1, candidates, len(slots)), schedule, gen)
+    s = torch.full((1, candidates), 0.1)
+    parts = {
+        "encode": lambda: model.encode(one),
+        "step": lambda: model.estimate(compact, T, s),
+        "ranking": lambda: ranking_score(model, compact, T, schedule, SamplerConfig().rank_levels, gen),
+    }
+    out = {}
+    for name, fn in parts.items():
+        times = []
+        for _ in range(repeats + 2):
+            t = time.perf_counter()
+            fn()
+            times.append(1000 * (time.perf_counter() - t))
+        out[name] = statistics.median(times[2:])
+    return out
 
 
 if __name__ == "__main__":
