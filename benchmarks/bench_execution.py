@@ -162,6 +162,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--candidates", type=int, default=32)
     ap.add_argument("--steps", type=int, default=8)
     ap.add_argument("--eta", type=float, default=EpisodeConfig.eta, help="sampler: fresh noise per step, 0 .. 1")
+    ap.add_argument("--ranking", default=EpisodeConfig.ranking, help="sampler: the ranking score, renoise or last_step")
     ap.add_argument("--enough", type=int, default=EpisodeConfig.enough, help="feasible plans compared (default 3)")
     ap.add_argument("--no-grasp-check", action="store_true", help="plan candidates in the policy's order only")
     ap.add_argument("--no-place-check", action="store_true", help="do not demote candidates with a blocked release")
@@ -182,6 +183,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         candidates=args.candidates,
         steps=args.steps,
         eta=args.eta,
+        ranking=args.ranking,
         enough=args.enough,
         grasp_check=not args.no_grasp_check,
         place_check=not args.no_place_check,
@@ -226,6 +228,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             "candidates": cfg.candidates,
             "steps": cfg.steps,
             "eta": cfg.eta,
+            "ranking": cfg.ranking,
             "max_tries": cfg.max_tries,
             "enough": cfg.enough,
             "grasp_check": cfg.grasp_check,

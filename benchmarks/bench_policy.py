@@ -7,8 +7,9 @@ Run: ``.venv/bin/python benchmarks/bench_policy.py [--model DIR] [--threads 2] [
   draws each); the token grouping, done by the data workers, is timed separately per sample;
 - sampling latency [ms]: encode the scene once, then 32 candidates of a 2-stage chain (gripper
   stage with 2 frames, object stage with 3) through ``--steps`` reverse steps (default: the
-  sampler's default, 8, and 12) plus the ranking pass (all its levels in one call); median and
-  90th percentile over ``--repeats``;
+  sampler's default, 8, and 12) plus the ranking pass (all its levels in one call), and the
+  default step count ranked by the last step instead (no ranking pass,
+  :mod:`comok.policy.sampler`); median and 90th percentile over ``--repeats``;
 - where a sampling's time goes [ms], each part timed alone (medians over ``--repeats``): the
   scene encoding, one network call of the reverse process (32 chains) and the ranking pass, so
   that a sampling takes about ``encode + steps * step + ranking`` plus the sampler's own pose
@@ -127,19 +128,23 @@ def main() -> None:
     model.eval()
     one = synthetic_inputs(1, P, cfg, gen)
     sampling = []
-    for steps in args.steps:
-        sampler = SamplerConfig(num_candidates=args.candidates, steps=steps)
+    # every step count with the default ranking, and the default step count ranked by the last step
+    runs = [(steps, SamplerConfig.ranking) for steps in args.steps] + [(SamplerConfig.steps, "last_step")]
+    for steps, ranking in runs:
+        sampler = SamplerConfig(num_candidates=args.candidates, steps=steps, ranking=ranking)
         lat = []
         for _ in range(args.repeats + 2):
             t = time.perf_counter()
             sample_candidates(model, one, sampler, gen)
             lat.append(1000 * (time.perf_counter() - t))
         lat = sorted(lat[2:])
+        extra = 1 if ranking == "renoise" and sampler.rank_levels else 0  # the ranking's own call
         sampling.append(
             {
                 "candidates": args.candidates,
                 "steps": steps,
-                "network_calls": steps + (1 if sampler.rank_levels else 0) + 1,  # + the ranking call + encode
+                "ranking": ranking,
+                "network_calls": steps + extra + 1,  # + the encoder
                 "median_ms": statistics.median(lat),
                 "p90_ms": lat[int(0.9 * (len(lat) - 1))],
             }

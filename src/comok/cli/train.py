@@ -43,6 +43,7 @@ def register(sub: Any) -> None:
     a.add_argument(
         "--eta", type=float, help="sampler: share of fresh noise per step, 0 .. 1 (default: the sampler's, 1)"
     )
+    a.add_argument("--ranking", help="sampler: the ranking score, renoise (default) or last_step")
     a.add_argument("--seed", type=int, default=0)
     a.add_argument("--no-execute", action="store_true", help="do not execute top candidates of sparse tasks")
     a.add_argument(
@@ -123,6 +124,7 @@ def run_eval(args: argparse.Namespace) -> int:
         check=args.check,
         steps=args.steps,
         eta=EvalConfig.eta if args.eta is None else args.eta,
+        ranking=args.ranking or EvalConfig.ranking,
         seed=args.seed,
         execute_sparse=not args.no_execute,
         grasp_check=not args.no_grasp_check,

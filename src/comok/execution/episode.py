@@ -60,6 +60,7 @@ class EpisodeConfig:
         candidates: Chains sampled by the policy.
         steps: Sampler steps.
         eta: The sampler's share of fresh noise per step (:class:`~comok.policy.sampler.SamplerConfig`).
+        ranking: The sampler's ranking score (:data:`~comok.policy.sampler.RANKINGS`).
         max_tries: Candidates planned at most (ranked order).
         enough: Stop planning once this many are feasible; the shortest joint path among them wins,
             compared inside the best tier of the cloud checks (:class:`~comok.planning.ordering.Ordered`).
@@ -93,6 +94,7 @@ class EpisodeConfig:
     candidates: int = 32
     steps: int = 8
     eta: float = 1.0
+    ranking: str = "renoise"
     max_tries: int = 16
     enough: int = 3
     grasp_check: bool = True
@@ -469,7 +471,7 @@ def _policy_candidates(
     plan = SentencePlanner(texts=policy.texts).plan(sentence, objects=cloud.names)
     t = time.perf_counter()
     timings["perception"] += t - start
-    sampler = SamplerConfig(num_candidates=cfg.candidates, steps=cfg.steps, eta=cfg.eta)
+    sampler = SamplerConfig(num_candidates=cfg.candidates, steps=cfg.steps, eta=cfg.eta, ranking=cfg.ranking)
     regions: list[Any] = []
     chains = predict_cloud(policy, cloud, plan, sampler, scene.seed, grounder, regions)
     timings["sampling"] += time.perf_counter() - t

@@ -70,7 +70,8 @@ ERROR_KEYS = ("t_mm", "r_deg", "realised_t_mm", "realised_r_deg", "keypoint_t_mm
 @dataclass(frozen=True)
 class EvalConfig:
     """Attributes: scenes per task; candidates per scene; check: candidates executed per scene
-    (dense tasks); steps: sampler steps; eta: the sampler's fresh-noise share; seed;
+    (dense tasks); steps: sampler steps; eta: the sampler's fresh-noise share; ranking: the
+    sampler's ranking score (:data:`~comok.policy.sampler.RANKINGS`); seed;
     execute_sparse: also execute the top candidate of the sparse tasks and pour; grasp_check: also
     the valid ratio and top-1 success in checked order
     (:func:`~comok.planning.ordering.order_candidates`); refine: also the valid ratios of the
@@ -81,6 +82,7 @@ class EvalConfig:
     check: int = 8
     steps: int = 8
     eta: float = SamplerConfig.eta
+    ranking: str = SamplerConfig.ranking
     seed: int = 0
     execute_sparse: bool = True
     grasp_check: bool = True
@@ -194,7 +196,7 @@ def evaluate_actions(
     cfg = cfg or EvalConfig()
     dataset, present = eval_dataset(policy, data, split)
     wanted = [t for t in (tasks or present) if t in present]
-    sampler = SamplerConfig(num_candidates=cfg.candidates, steps=cfg.steps, eta=cfg.eta)
+    sampler = SamplerConfig(num_candidates=cfg.candidates, steps=cfg.steps, eta=cfg.eta, ranking=cfg.ranking)
     results: dict[str, Any] = {}
     plots: dict[str, Any] = {}
     for task in wanted:

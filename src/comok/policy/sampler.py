@@ -5,10 +5,22 @@ annealed reverse process of :func:`comok.policy.diffusion.sample` over the scene
 slots only (padded slots are dropped, which changes nothing because nothing attends to them and
 halves the work for two-stage chains).
 
-Ranking score (higher is better): the negative denoising error of the candidate, re-noised at the
-small levels ``rank_levels`` with fixed noise, all levels denoised in one network call. The denoising
-error at small noise is the score-matching term of the chain's log-likelihood, so candidates in
-the middle of a mode score higher than those between modes or at its fringe.
+Ranking score (higher is better): the negative denoising error of the candidate at a small noise
+level. The denoising error at small noise is the score-matching term of the chain's
+log-likelihood, so candidates in the middle of a mode score higher than those between modes or at
+its fringe. Two ways to get it (``SamplerConfig.ranking``):
+
+- ``"renoise"`` (default): the final candidate re-noised at the levels ``rank_levels`` with fixed
+  noise, all levels denoised in one extra network call (at 32 candidates and two levels about 1.5
+  reverse steps of time).
+- ``"last_step"``: the reverse process's own last step, no extra network call. Its input ``T_K``
+  is the previous step's clean estimate ``T0_{K-1}`` plus fresh noise at the last level ``s_K``
+  (``eta = 1``; with ``eta < 1`` part of the remaining step besides), and the network's vector
+  there should point back to ``T0_{K-1}``: the score is ``-mean |v(T_K) - normalise(log(T_K^-1
+  T0_{K-1}))|^2`` over real slots, the error of a denoising pass computed anyway.
+
+On the shipped model's held-out scenes the two order the candidates about equally well, but with
+the arm ``"last_step"`` lost grasp episodes (``docs/policy.md``, "The math").
 """
 
 from __future__ import annotations
@@ -18,14 +30,19 @@ from dataclasses import dataclass, replace
 import torch
 
 from comok.errors import InvalidInputError
-from comok.policy.diffusion import NoiseSchedule, add_noise, sample
+from comok.policy.diffusion import NoiseSchedule, add_noise, normalise, sample, tangent_between
 from comok.policy.model import ComokPolicy, PolicyInputs, SceneMemory
+
+RANKINGS = ("renoise", "last_step")
+"""The ranking scores of :class:`SamplerConfig` (module docstring)."""
 
 
 @dataclass(frozen=True)
 class SamplerConfig:
     """Attributes: num_candidates per scene; steps of the reverse process (network calls); eta: 0
-    deterministic, up to 1 fresh noise per step; rank_levels: noise levels of the ranking score.
+    deterministic, up to 1 fresh noise per step; ranking: how the ranking score is computed,
+    one of :data:`RANKINGS` (module docstring; ``"last_step"`` needs ``steps >= 2``);
+    rank_levels: the noise levels of the ``"renoise"`` ranking.
 
     ``eta = 1`` (every step re-draws all its noise) is the default: at 8 steps it lowers the shipped
     model's mug-on-rack rotation error from 5.8 to 4.9 deg and raises the share of pour candidates
@@ -36,6 +53,7 @@ class SamplerConfig:
     num_candidates: int = 32
     steps: int = 8
     eta: float = 1.0
+    ranking: str = "renoise"
     rank_levels: tuple[float, ...] = (0.01, 0.03)
 
     def __post_init__(self) -> None:
@@ -45,6 +63,11 @@ class SamplerConfig:
             raise InvalidInputError("steps", f"must be an integer >= 1, got {self.steps!r}")
         if not 0.0 <= self.eta <= 1.0:
             raise InvalidInputError("eta", f"must be in [0, 1], got {self.eta!r}")
+        if self.ranking not in RANKINGS:
+            choices = ", ".join(RANKINGS)
+            raise InvalidInputError("ranking", f"unknown ranking {self.ranking!r}", f"choose one of {choices}")
+        if self.ranking == "last_step" and self.steps < 2:
+            raise InvalidInputError("ranking", "'last_step' needs steps >= 2", "take more steps or rank by 'renoise'")
         if any(not 0 < s <= 1 for s in self.rank_levels):
             raise InvalidInputError("rank_levels", f"must be in (0, 1], got {self.rank_levels!r}")
 
@@ -82,15 +105,44 @@ def sample_candidates(
     compact = select_slots(memory, slots)
     N = cfg.num_candidates
 
+    calls: list[tuple[torch.Tensor, torch.Tensor, torch.Tensor]] = []  # (T, s, T0) of the last two steps
+
     def estimate(T: torch.Tensor, s: torch.Tensor) -> torch.Tensor:
-        return model.estimate(compact, T, s[..., 0])
+        T0 = model.estimate(compact, T, s[..., 0])
+        calls[:] = [*calls[-1:], (T, s, T0)]
+        return T0
 
     T_real = sample(estimate, (B, N, len(slots)), schedule, cfg.steps, cfg.eta, generator)
-    score = ranking_score(model, compact, T_real, schedule, cfg.rank_levels, generator)
+    if cfg.ranking == "last_step":
+        (_, _, T0_before), (T_last, s_last, T0_last) = calls
+        score = last_step_score(compact, T_last, s_last, T0_last, T0_before, schedule)
+    else:
+        score = ranking_score(model, compact, T_real, schedule, cfg.rank_levels, generator)
     T = torch.eye(4).expand(B, N, L, 4, 4).clone()
     T[:, :, slots] = T_real
     padded = ~memory.pose_valid[:, None, :, None, None]  # slots real in another scene of the batch
     return torch.where(padded, torch.eye(4), T), score
+
+
+def last_step_score(
+    memory: SceneMemory,
+    T: torch.Tensor,
+    s: torch.Tensor,
+    T0: torch.Tensor,
+    T0_before: torch.Tensor,
+    schedule: NoiseSchedule,
+) -> torch.Tensor:
+    """The ``"last_step"`` ranking score ``(B, N)`` (module docstring): the last step's input ``T
+    (B, N, L', 4, 4)`` at levels ``s (B, N, L')``, the network's clean estimate there ``T0`` and the
+    step before's ``T0_before``; ``-mean`` squared error of the normalised vectors to them."""
+    err = (normalise(tangent_between(T, T0), s, schedule) - normalise(tangent_between(T, T0_before), s, schedule)) ** 2
+    return -mean_over_real(err, memory)
+
+
+def mean_over_real(err: torch.Tensor, memory: SceneMemory) -> torch.Tensor:
+    """The mean of ``err (B, M, L', 6)`` over real slots and components; ``(B, M)``."""
+    w = memory.pose_valid[:, None, :, None].to(err.dtype)
+    return (err * w).sum((-1, -2)) / (6 * w.sum((-1, -2))).clamp(min=1.0)
 
 
 def ranking_score(
@@ -101,17 +153,16 @@ def ranking_score(
     levels: tuple[float, ...],
     generator: torch.Generator | None = None,
 ) -> torch.Tensor:
-    """``-mean`` squared denoising error of ``T (B, N, L', 4, 4)`` over real slots and ``levels``. ``(B, N)``."""
+    """The ``"renoise"`` ranking score ``(B, N)``: ``-mean`` squared denoising error of ``T (B, N,
+    L', 4, 4)`` over real slots and ``levels``."""
     B, N, L = T.shape[:3]
     K = len(levels)
     if K == 0:
         return torch.zeros(B, N)
-    w = memory.pose_valid[:, None, :, None].to(T.dtype)
     # the noise drawn level by level, in order; then the K noisy copies of the candidates side by
     # side, (B, K N), noised and denoised in one call each
     n = torch.cat([torch.randn(B, N, L, 6, generator=generator, dtype=T.dtype) for _ in levels], 1)
     s = torch.cat([torch.full((B, N), level) for level in levels], 1)
     noisy, target = add_noise(T.repeat(1, K, 1, 1, 1), s[..., None].expand(B, K * N, L), schedule, n=n)
     err = (model.denoise(memory, noisy, s) - target) ** 2
-    per = (err * w).sum((-1, -2)) / (6 * w.sum((-1, -2))).clamp(min=1.0)
-    return -per.view(B, K, N).mean(1)
+    return -mean_over_real(err, memory).view(B, K, N).mean(1)
