@@ -46,8 +46,10 @@ def test_last_step_score_is_the_error_of_the_step_back_to_the_previous_estimate(
     assert torch.allclose(exact, torch.zeros(B, N), atol=1e-6)
 
     # candidate i misses by i times a fixed fraction of the noise, in translation and rotation
-    miss = 0.5 * torch.arange(N, dtype=torch.float32)[None, :, None, None] * torch.cat(
-        (sigma_t[..., None].expand(B, N, L, 3), sigma_r[..., None].expand(B, N, L, 3)), -1
+    miss = (
+        0.5
+        * torch.arange(N, dtype=torch.float32)[None, :, None, None]
+        * torch.cat((sigma_t[..., None].expand(B, N, L, 3), sigma_r[..., None].expand(B, N, L, 3)), -1)
     )
     T0 = apply_tangent(T0_before, miss * torch.tensor([1.0, -1.0, 0.5, 0.3, -0.2, 0.8]))
     score = last_step_score(memory, T, s, T0, T0_before, SCHEDULE)
