@@ -9,7 +9,7 @@ Run: ``.venv/bin/python benchmarks/bench_policy.py [--model DIR] [--threads 2] [
   stage with 2 frames, object stage with 3) through ``--steps`` reverse steps (default: the
   sampler's default, 8, and 12) plus the ranking pass (all its levels in one call), and the
   default step count ranked by the last step instead (no ranking pass,
-  :mod:`comok.policy.sampler`); median and 90th percentile over ``--repeats``;
+  :mod:`comok.policy.sampler`); median, 90th percentile and minimum over ``--repeats``;
 - where a sampling's time goes [ms], each part timed alone (medians over ``--repeats``): the
   scene encoding, one network call of the reverse process (32 chains) and the ranking pass, so
   that a sampling takes about ``encode + steps * step + ranking`` plus the sampler's own pose
@@ -147,6 +147,7 @@ def main() -> None:
                 "network_calls": steps + extra + 1,  # + the encoder
                 "median_ms": statistics.median(lat),
                 "p90_ms": lat[int(0.9 * (len(lat) - 1))],
+                "min_ms": lat[0],  # what the machine gives when nothing else slows it
             }
         )
     parts = sampling_parts(model, one, args.candidates, args.repeats, gen)
