@@ -53,6 +53,13 @@ def test_predict_writes_valid_chains(tmp_path: Path, capsys: pytest.CaptureFixtu
     assert clearance == sorted(clearance, reverse=True)
     out_text = capsys.readouterr().out
     assert "grasp check:" in out_text and "release check: 0 blocked" in out_text  # nothing but table and rack
+    # ranked by the last step instead: the same candidates (the same seed), scored otherwise
+    assert main([*args, "--candidates", "6", "--steps", "4", "--ranking", "last_step"]) == 0
+    fast = load_chains(out).candidates
+    assert sorted(c.score for c in fast) != sorted(scores)
+    assert sorted(round(c.stages[1].T_action_seq[-1][0, 3], 6) for c in fast) == sorted(
+        round(c.stages[1].T_action_seq[-1][0, 3], 6) for c in checked
+    )
 
 
 def test_support_is_found_without_labels_and_the_cloud_is_resampled() -> None:
@@ -87,6 +94,12 @@ def test_bad_inputs_give_clear_errors(tmp_path: Path, capsys: pytest.CaptureFixt
         assert main(["predict", "--cloud", str(cloud), "--task", sentence, "--out", str(tmp_path / "o.json")]) == 2
         err = capsys.readouterr().err
         assert "comok predict: error" in err and message in err, err
+    out = str(tmp_path / "o.json")
+    assert (
+        main(["predict", "--cloud", str(good), "--task", "hang the mug on the rack", "--out", out, "--ranking", "best"])
+        == 2
+    )
+    assert "choose one of renoise, last_step" in capsys.readouterr().err
     assert not (tmp_path / "o.json").exists()
 
 
