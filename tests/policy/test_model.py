@@ -14,7 +14,8 @@ from comok.policy.config import PolicyConfig
 from comok.policy.model import (
     ComokPolicy,
     PolicyInputs,
-    denoising_vector,
+    as_vector,
+    clean_estimate,
     pack_poses,
     pose_valid,
     scene_turn,
@@ -204,7 +205,8 @@ def test_denoising_vector_uses_the_schedules_rotation_noise(power: float) -> Non
     sd = 1.0
     c_skip, c_out = sd**2 / (sigma**2 + sd**2), sigma * sd / torch.sqrt(sigma**2 + sd**2)
     f_r = (rotmat_to_rot6d(T_0[..., :3, :3]) - c_skip * rotmat_to_rot6d(T_s[..., :3, :3])) / c_out
-    v = denoising_vector(T_s, schedule.sigmas(s)[1], torch.zeros(3, 5, 2, 3, dtype=torch.float64), f_r, sd)
+    sigma_r = schedule.sigmas(s)[1]
+    v = as_vector(T_s, sigma_r, *clean_estimate(T_s, sigma_r, torch.zeros(3, 5, 2, 3, dtype=torch.float64), f_r, sd))
     target = normalise(tangent_between(T_s, T_0), s[..., None].expand(3, 5, 2), schedule)
     assert torch.allclose(v[..., 3:], target[..., 3:], atol=1e-6)
     step = so3_log(T_s[..., :3, :3].transpose(-1, -2) @ T_0[..., :3, :3])
@@ -368,7 +370,9 @@ def test_denoising_vector_body_term_acts_in_the_pose_frame() -> None:
     sigma_r = torch.full((2, 3), 0.4, dtype=torch.float64)
     body = 0.5 * torch.randn(2, 3, 4, 6, generator=gen, dtype=torch.float64)
     zeros = torch.zeros(2, 3, 4, 3, dtype=torch.float64)
-    v = denoising_vector(T_s, sigma_r, zeros, torch.zeros(2, 3, 4, 6, dtype=torch.float64), 1.0, body)
+    v = as_vector(
+        T_s, sigma_r, *clean_estimate(T_s, sigma_r, zeros, torch.zeros(2, 3, 4, 6, dtype=torch.float64), 1.0, body)
+    )
     # f_r = 0 leaves the world-frame estimate at R_s (c_skip only rescales its columns)
     c_out = 0.4 / (0.4**2 + 1.0) ** 0.5
     assert torch.allclose(v[..., :3], (T_s[..., :3, :3] @ body[..., :3, None])[..., 0], atol=1e-10)

@@ -40,7 +40,7 @@ class PolicyConfig:
             are told apart by a learned region embedding either way).
         text_dim: Width of the sentence embeddings.
         rotation_sigma_data: Spread [rad] of the clean rotations in the rotation preconditioning
-            (:func:`comok.policy.model.denoising_vector`).
+            (:func:`comok.policy.model.clean_estimate`).
         pose_fourier: Pose tokens also get the Fourier encoding of their translation (the one the
             point tokens' centres get), so that attention can compare a pose's position with the
             points' at the encoding's resolution (~1 cm wavelength at 8 bands). Its projection

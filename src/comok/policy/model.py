@@ -163,30 +163,9 @@ def clean_estimate(
     sigma_data: float,
     body: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """The network's raw outputs read as ``(f (..., 3), R0_hat (..., 3, 3))``: the normalised
-    translation step and the clean-rotation estimate of :func:`denoising_vector`, before the
-    rotation becomes a tangent vector."""
-    R_s = T[..., :3, :3]
-    sigma = sigma_r[..., None, None].to(T.dtype)  # (B, N, 1, 1) against (B, N, L, 6)
-    denom = torch.sqrt(sigma**2 + sigma_data**2)
-    c_out = sigma * sigma_data / denom
-    six = (sigma_data**2 / denom**2) * rotmat_to_rot6d(R_s) + c_out * f_r
-    R0_hat = rot6d_to_rotmat(six)
-    if body is not None:
-        R0_hat = R0_hat @ so3_exp(c_out * body[..., 3:])
-        f_t = f_t + (R_s @ body[..., :3, None])[..., 0]
-    return f_t, R0_hat
-
-
-def denoising_vector(
-    T: torch.Tensor,
-    sigma_r: torch.Tensor,
-    f_t: torch.Tensor,
-    f_r: torch.Tensor,
-    sigma_data: float,
-    body: torch.Tensor | None = None,
-) -> torch.Tensor:
-    """The normalised denoising vector ``(..., 6)`` from the network's raw outputs.
+    """The network's raw outputs at noisy poses ``T`` read as ``(f (..., 3), R0_hat (..., 3, 3))``:
+    the normalised translation step and the clean-rotation estimate; :func:`as_vector` makes the
+    normalised denoising vector of them.
 
     Translation: ``f_t`` is the vector itself (noise prediction, which is well conditioned for
     translations). Rotation: a clean-rotation estimate with EDM-style preconditioning,
@@ -205,12 +184,21 @@ def denoising_vector(
     frame ("the slot runs 30 deg to my left"), and so is the step it implies; the world-frame
     outputs would need it multiplied by the pose's rotation first.
     """
-    return as_vector(T, sigma_r, *clean_estimate(T, sigma_r, f_t, f_r, sigma_data, body))
+    R_s = T[..., :3, :3]
+    sigma = sigma_r[..., None, None].to(T.dtype)  # (B, N, 1, 1) against (B, N, L, 6)
+    denom = torch.sqrt(sigma**2 + sigma_data**2)
+    c_out = sigma * sigma_data / denom
+    six = (sigma_data**2 / denom**2) * rotmat_to_rot6d(R_s) + c_out * f_r
+    R0_hat = rot6d_to_rotmat(six)
+    if body is not None:
+        R0_hat = R0_hat @ so3_exp(c_out * body[..., 3:])
+        f_t = f_t + (R_s @ body[..., :3, None])[..., 0]
+    return f_t, R0_hat
 
 
 def as_vector(T: torch.Tensor, sigma_r: torch.Tensor, f_t: torch.Tensor, R0_hat: torch.Tensor) -> torch.Tensor:
-    """:func:`clean_estimate`'s outputs at poses ``T`` as the normalised vector ``(f_t, log(R_s^T
-    R0_hat) / sigma_r)`` ``(..., 6)``."""
+    """:func:`clean_estimate`'s outputs at poses ``T`` as the normalised denoising vector ``(f_t,
+    log(R_s^T R0_hat) / sigma_r)`` ``(..., 6)``."""
     v_r = so3_log(T[..., :3, :3].transpose(-1, -2) @ R0_hat) / sigma_r[..., None, None].to(T.dtype)
     return torch.cat((f_t, v_r), dim=-1)
 
@@ -259,7 +247,7 @@ class ComokPolicy(nn.Module):
         nn.init.zeros_(self.out.weight)  # start as the zero denoiser
         nn.init.zeros_(self.out.bias)
         self.out_body: nn.Linear | None = None
-        if cfg.relative_attention or cfg.region_shape:  # the pose-frame correction of denoising_vector, zero start
+        if cfg.relative_attention or cfg.region_shape:  # the pose-frame correction of clean_estimate, zero start
             self.out_body = nn.Linear(W, 6)
             nn.init.zeros_(self.out_body.weight)
             nn.init.zeros_(self.out_body.bias)
