@@ -34,6 +34,7 @@ import resource
 import statistics
 import subprocess
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -45,7 +46,7 @@ from comok.policy.diffusion import NoiseSchedule, sample_prior
 from comok.policy.model import ComokPolicy, PolicyInputs
 from comok.policy.objective import denoising_loss
 from comok.policy.pointcloud import make_grouping
-from comok.policy.sampler import SamplerConfig, ranking_score, sample_candidates, select_slots
+from comok.policy.sampler import SamplerConfig, ranking_score, real_slots, sample_candidates
 
 RESULTS = Path(__file__).parent / "results" / "policy.json"
 DEFAULT_MODEL = Path(__file__).parents[1] / "src" / "comok" / "policy" / "default"
@@ -132,12 +133,7 @@ def main() -> None:
     runs = [(steps, SamplerConfig.ranking) for steps in args.steps] + [(SamplerConfig.steps, "last_step")]
     for steps, ranking in runs:
         sampler = SamplerConfig(num_candidates=args.candidates, steps=steps, ranking=ranking)
-        lat = []
-        for _ in range(args.repeats + 2):
-            t = time.perf_counter()
-            sample_candidates(model, one, sampler, gen)
-            lat.append(1000 * (time.perf_counter() - t))
-        lat = sorted(lat[2:])
+        lat = sorted(timed_ms(lambda c=sampler: sample_candidates(model, one, c, gen), args.repeats))
         extra = 1 if ranking == "renoise" and sampler.rank_levels else 0  # the ranking's own call
         sampling.append(
             {
@@ -196,9 +192,7 @@ def sampling_parts(
 ) -> dict[str, float]:
     """Median [ms] of the encoding, one reverse-process network call and the ranking pass."""
     schedule = NoiseSchedule.for_policy(model.cfg)
-    memory = model.encode(one)
-    slots = memory.pose_valid.any(0).nonzero().flatten()
-    compact = select_slots(memory, slots)
+    slots, compact = real_slots(model.encode(one))
     T = sample_prior((1, candidates, len(slots)), schedule, gen)
     s = torch.full((1, candidates), 0.1)
     parts = {
@@ -206,15 +200,19 @@ def sampling_parts(
         "step": lambda: model.estimate(compact, T, s),
         "ranking": lambda: ranking_score(model, compact, T, schedule, SamplerConfig().rank_levels, gen),
     }
-    out = {}
-    for name, fn in parts.items():
-        times = []
-        for _ in range(repeats + 2):
-            t = time.perf_counter()
-            fn()
-            times.append(1000 * (time.perf_counter() - t))
-        out[name] = statistics.median(times[2:])
-    return out
+    return {name: statistics.median(timed_ms(fn, repeats)) for name, fn in parts.items()}
+
+
+def timed_ms(fn: Callable[[], object], repeats: int, warmup: int = 2) -> list[float]:
+    """Wall-clock times [ms] of ``repeats`` calls of ``fn``, after ``warmup`` untimed ones."""
+    for _ in range(warmup):
+        fn()
+    times = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        fn()
+        times.append(1000 * (time.perf_counter() - t))
+    return times
 
 
 if __name__ == "__main__":

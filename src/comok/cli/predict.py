@@ -26,7 +26,7 @@ def register(sub: Any) -> None:
     p.add_argument("--grounding", metavar="DIR", help="region-grounding model (default: the shipped one)")
     p.add_argument("--candidates", type=int, default=32)
     p.add_argument("--steps", type=int, default=8, help="sampler steps (default 8)")
-    p.add_argument("--ranking", default="renoise", help="ranking score: renoise (default) or last_step (faster)")
+    p.add_argument("--ranking", help="ranking score: renoise (default) or last_step (faster)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--no-refine", action="store_true", help="write the policy's candidates unrefined by the cloud")
     p.add_argument("--no-grasp-check", action="store_true", help="keep the policy's order (no point-cloud grasp check)")
@@ -52,7 +52,9 @@ def run(args: argparse.Namespace) -> int:
     plan = SentencePlanner(texts=policy.texts).plan(args.task, objects=cloud.names, held=args.held)
     grounder = default_grounder(args.grounding)
     t_plan = time.perf_counter()
-    sampler = SamplerConfig(num_candidates=args.candidates, steps=args.steps, ranking=args.ranking)
+    sampler = SamplerConfig(
+        num_candidates=args.candidates, steps=args.steps, ranking=args.ranking or SamplerConfig.ranking
+    )
     regions: list[Any] = []
     chains = predict_cloud(policy, cloud, plan, sampler, args.seed, grounder, regions)
     env = [stage.env for stage in plan.stages]

@@ -19,7 +19,7 @@ def register(sub: Any) -> None:
     p.add_argument("--model", metavar="DIR", help="model or run folder (default: the shipped model)")
     p.add_argument("--candidates", type=int, default=32)
     p.add_argument("--steps", type=int, default=8, help="sampler steps (default 8)")
-    p.add_argument("--ranking", default="renoise", help="ranking score: renoise (default) or last_step (faster)")
+    p.add_argument("--ranking", help="ranking score: renoise (default) or last_step (faster)")
     p.add_argument("--closed-loop", action="store_true",
                    help="look again at a held object before its stage, re-target the stage")  # fmt: skip
     p.add_argument("--no-search", action="store_true",
@@ -49,7 +49,7 @@ def run(args: argparse.Namespace) -> int:
         source=args.source,
         candidates=args.candidates,
         steps=args.steps,
-        ranking=args.ranking,
+        ranking=args.ranking or EpisodeConfig.ranking,
         closed_loop=args.closed_loop,
         search=None if args.no_search else SearchConfig(),
         refine=None if args.no_refine else RefineConfig(),

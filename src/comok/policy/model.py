@@ -366,14 +366,12 @@ class ComokPolicy(nn.Module):
         gives the same rotation up to rounding. What the sampler steps from."""
         f_t, R0 = self.outputs(memory, self.into_seen(memory, T), s)
         sigma_t = self.schedule.sigmas(s)[0][..., None, None].to(T.dtype)
-        T0 = T.clone()
-        if memory.canonical is None:
-            T0[..., :3, 3] = T[..., :3, 3] + sigma_t * f_t
-            T0[..., :3, :3] = R0
-        else:  # back into the world: R_c T0_seen
+        if memory.canonical is not None:  # back into the world: R_c of the step and of the rotation
             Rc = memory.canonical[:, None, None]
-            T0[..., :3, 3] = T[..., :3, 3] + sigma_t * (Rc @ f_t[..., None])[..., 0]
-            T0[..., :3, :3] = Rc @ R0
+            f_t, R0 = (Rc @ f_t[..., None])[..., 0], Rc @ R0
+        T0 = T.clone()
+        T0[..., :3, 3] = T[..., :3, 3] + sigma_t * f_t
+        T0[..., :3, :3] = R0
         return T0
 
     def into_seen(self, memory: SceneMemory, T: torch.Tensor) -> torch.Tensor:

@@ -72,19 +72,21 @@ class SamplerConfig:
             raise InvalidInputError("rank_levels", f"must be in (0, 1], got {self.rank_levels!r}")
 
 
-def select_slots(memory: SceneMemory, slots: torch.Tensor) -> SceneMemory:
-    """The memory restricted to pose slots ``slots (L',)``."""
+def real_slots(memory: SceneMemory) -> tuple[torch.Tensor, SceneMemory]:
+    """The pose slots real in some scene of the batch ``(L',)`` and the memory restricted to them."""
+    slots = memory.pose_valid.any(0).nonzero().flatten()
     cross = memory.cross_allowed
     if cross.shape[1] > 1:
         cross = cross[:, slots]
     regions = None if memory.slot_regions is None else memory.slot_regions[:, slots]
-    return replace(
+    compact = replace(
         memory,
         cross_allowed=cross,
         pose_context=memory.pose_context[:, slots],
         pose_valid=memory.pose_valid[:, slots],
         slot_regions=regions,
     )
+    return slots, compact
 
 
 @torch.inference_mode()
@@ -101,8 +103,7 @@ def sample_candidates(
     schedule = NoiseSchedule.for_policy(model.cfg)
     memory = model.encode(inputs)
     B, L = memory.pose_valid.shape
-    slots = memory.pose_valid.any(0).nonzero().flatten()
-    compact = select_slots(memory, slots)
+    slots, compact = real_slots(memory)
     N = cfg.num_candidates
 
     calls: list[tuple[torch.Tensor, torch.Tensor, torch.Tensor]] = []  # (T, s, T0) of the last two steps
