@@ -76,6 +76,9 @@ def test_dense_task_valid_ratios_in_both_orders(tmp_path: Path) -> None:
     for key in ("valid_ratio", "valid_ratio_refined", "valid_ratio_checked", "top1_success", "top1_success_checked"):
         assert task[key] in (0.0, 1 / 3, 2 / 3, 1.0), (key, task[key])
     assert "valid, checked order" in (tmp_path / "eval" / "actions.md").read_text()
+    (name, per), *rest = task["valid_by_object"].items()  # one scene: one object, its ratios the task's
+    assert not rest and name in ("bottle", "box", "tripod", "mug") and per["scenes"] == 1
+    assert all(per[k] == task[k] for k in ("valid_ratio", "valid_ratio_refined", "valid_ratio_checked"))
 
 
 @pytest.mark.slow
@@ -111,3 +114,30 @@ def test_placement_valid_ratio_by_the_three_criteria(tmp_path: Path) -> None:
     cells = dict(zip(header.split("|"), row.split("|"), strict=True))
     assert cells[" valid, three criteria "].strip() == "50%" and cells[" valid ratio "].strip() == "33%"
     assert cells[" three criteria, refined "].strip() == "75%" and cells[" valid, refined "].strip() == "67%"
+
+
+def test_scene_object_is_the_moved_object_or_what_a_grasp_picks_up() -> None:
+    from types import SimpleNamespace
+
+    from comok.policy.evaluate import scene_object
+
+    def record(moved: tuple[str, ...], env: tuple[str | None, ...]) -> Any:
+        return SimpleNamespace(stage_manipulated=moved, stage_env=env)
+
+    assert scene_object(record(("gripper",), ("box",))) == "box"
+    assert scene_object(record(("gripper", "bottle"), ("bottle", "table"))) == "bottle"
+    assert scene_object(record(("gripper",), (None,))) == "-"
+
+
+def test_valid_ratios_by_object_get_their_own_table(tmp_path: Path) -> None:
+    from comok.policy.evaluate import write_report
+
+    by_object = {"box": {"scenes": 2, "valid_ratio": 0.5, "valid_ratio_refined": 1.0},
+                 "mug": {"scenes": 1, "valid_ratio": 0.25}}  # fmt: skip
+    entry = {"scenes": 3, "candidates": 8, "valid_ratio": 0.4, "valid_by_object": by_object}
+    report = {"checkpoint": "m", "step": 1, "split": "heldout", "seed": 0, "config": {}, "commit": "abc",
+              "tasks": {"grasp": entry}}  # fmt: skip
+    write_report(tmp_path, report, {})
+    text = (tmp_path / "actions.md").read_text()
+    assert "| grasp | box | 2 | 50% | 100% | - |" in text
+    assert "| grasp | mug | 1 | 25% | - | - |" in text

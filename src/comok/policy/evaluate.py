@@ -19,6 +19,9 @@ Per task, for each evaluated scene the policy samples ``num_candidates`` chains:
   order ``comok predict`` writes them and episodes plan them (refined when ``refine`` is set, then
   :func:`comok.planning.ordering.order_candidates`: by the clearance of their grasps, held objects
   moved through their ``o_env`` behind, then releases into another object last).
+  Both are also broken down by the object the scene is about (``valid_by_object``: a grasp's
+  o_env, a placement's moved object), since a task's objects fail in their own ways (a mug's rim
+  grasps, a box's closing axis across its short side).
 - stable placement also gets the paper's own measure over *every* candidate, without physics: the
   three criteria (placement point within 1 cm of the table, upright within 15 degrees, no obstacle
   penetrated) on the object moved by the candidate's object motion
@@ -136,6 +139,13 @@ def summary(values: NDArray[np.float64]) -> dict[str, float]:
     }
 
 
+def scene_object(record: SampleRecord) -> str:
+    """The object a scene is about: its last stage's moved object, or for a gripper stage its
+    o_env (the object a grasp picks up); ``"-"`` when neither names one."""
+    moved, env = record.stage_manipulated[-1], record.stage_env[-1]
+    return moved if moved != "gripper" else (env or "-")
+
+
 def executed_once(outcome: dict[int, bool], record: SampleRecord, chain: ActionChain) -> bool:
     """:func:`execute`, remembered in ``outcome`` by the chain's identity."""
     if id(chain) not in outcome:
@@ -230,6 +240,7 @@ def evaluate_task(
     errors: dict[str, list[float]] = {}
     counted = ("valid", "checked", "top", "executed", "refined", "valid_gc", "top_gc", "criteria", "criteria_refined")
     n = dict.fromkeys((*counted, "judged"), 0)
+    by_object: dict[str, dict[str, int]] = {}  # object -> scenes and the dense counts of its scenes
     for k, i in enumerate(tqdm(indices, desc=f"eval {task}", disable=not progress)):
         record = dataset.record(i)
         batch = collate([dataset[i]])
@@ -252,13 +263,23 @@ def evaluate_task(
         ordered = order_candidates(refined, cloud, record.stage_env).chains if cfg.grasp_check else []
         if task in DENSE:
             ok = [executed_once(outcome, record, c) for c in chains[: cfg.check]]  # the top in rank order
+            per = by_object.setdefault(
+                scene_object(record), dict.fromkeys(("scenes", "checked", "valid", "refined", "valid_gc"), 0)
+            )
+            per["scenes"], per["checked"], per["valid"] = (
+                per["scenes"] + 1,
+                per["checked"] + len(ok),
+                per["valid"] + sum(ok),
+            )
             n["valid"], n["checked"], n["top"] = n["valid"] + sum(ok), n["checked"] + len(ok), n["top"] + int(ok[0])
             n["executed"] += 1
             if cfg.refine:
-                n["refined"] += sum(executed_once(outcome, record, c) for c in refined[: cfg.check])
+                good = sum(executed_once(outcome, record, c) for c in refined[: cfg.check])
+                n["refined"], per["refined"] = n["refined"] + good, per["refined"] + good
             if cfg.grasp_check:
                 ok = [executed_once(outcome, record, c) for c in ordered[: cfg.check]]
                 n["valid_gc"], n["top_gc"] = n["valid_gc"] + sum(ok), n["top_gc"] + int(ok[0])
+                per["valid_gc"] += sum(ok)
         elif cfg.execute_sparse:
             n["top"], n["executed"] = n["top"] + int(executed_once(outcome, record, chains[0])), n["executed"] + 1
             if cfg.grasp_check:
@@ -274,6 +295,9 @@ def evaluate_task(
             result["valid_ratio_refined"] = n["refined"] / max(n["checked"], 1)
         if cfg.grasp_check:
             result["valid_ratio_checked"] = n["valid_gc"] / max(n["checked"], 1)
+        result["valid_by_object"] = {
+            name: {"scenes": c["scenes"], **ratios(c, cfg)} for name, c in sorted(by_object.items())
+        }
     if n["judged"]:
         result["valid_ratio_criteria"] = n["criteria"] / n["judged"]
         if cfg.refine:
@@ -284,6 +308,17 @@ def evaluate_task(
         if cfg.grasp_check:
             result["top1_success_checked"] = n["top_gc"] / n["executed"]
     return result
+
+
+def ratios(counts: dict[str, int], cfg: EvalConfig) -> dict[str, float]:
+    """The valid ratios of one object's executed candidates: as the network gives them, refined
+    and in checked order (the last two when ``cfg`` computes them)."""
+    out = {"valid_ratio": counts["valid"] / max(counts["checked"], 1)}
+    if cfg.refine:
+        out["valid_ratio_refined"] = counts["refined"] / max(counts["checked"], 1)
+    if cfg.grasp_check:
+        out["valid_ratio_checked"] = counts["valid_gc"] / max(counts["checked"], 1)
+    return out
 
 
 def record_meta_texts(record: SampleRecord) -> str:
@@ -344,9 +379,25 @@ def write_report(out: Path, report: dict[str, Any], plots: dict[str, Any]) -> No
         "the table and moved off obstacles); checked order: the first in the order `comok predict` writes",
         "them (refined, then grasp clearance on the cloud, held objects moved through their o_env behind,",
         "releases into another object last); top-1: the executed first candidate, network or checked order.",
-        "![errors](errors.png)",
         "",
     ]
+    objects = [
+        (task, name, c) for task, r in report["tasks"].items() for name, c in r.get("valid_by_object", {}).items()
+    ]
+    if objects:
+        lines += [
+            "Valid ratios by the object a scene is about (a grasp's object, a placement's moved object):",
+            "",
+            "| task | object | scenes | valid ratio | valid, refined | valid, checked order |",
+            "|---|---|---|---|---|---|",
+        ]
+        lines += [
+            f"| {task} | {name} | {c['scenes']} | {pct(c.get('valid_ratio'))} | {pct(c.get('valid_ratio_refined'))} "
+            f"| {pct(c.get('valid_ratio_checked'))} |"
+            for task, name, c in objects
+        ]
+        lines.append("")
+    lines += ["![errors](errors.png)", ""]
     atomic_write_text(out / "actions.md", "\n".join(lines))
     atomic_write_text(out / "actions.json", json.dumps(report, indent=1, sort_keys=True) + "\n")
     plot_errors(out / "errors.png", report)
