@@ -190,6 +190,36 @@ def test_task_mixing_weights(tmp_path: Path) -> None:
         LoaderConfig(task_weights={"grasp": -1.0})
 
 
+def test_object_weights_share_a_task_among_its_objects(tmp_path: Path) -> None:
+    """Within a task, scenes weigh in proportion to their object's weight; each task keeps its share."""
+    from dataclasses import replace
+
+    racks = [replace(synthetic_record(i, task="grasp"), stage_manipulated=("gripper", "rack")) for i in range(4, 8)]
+    write(tmp_path / "ds", [synthetic_record(i) for i in range(2)])
+    write(tmp_path / "ds", [synthetic_record(i, task="grasp") for i in range(4)] + racks, stream="grasp-train")
+    cfg = LoaderConfig(task_weights={"mug_on_rack": 1.0, "grasp": 1.0}, object_weights={"rack": 3.0}, augment=None)
+    ds = ComokDataset(tmp_path / "ds", cfg)
+    w = ds.sample_weights()
+    task = np.array([ds.meta(i)["task"] for i in range(len(ds))])
+    moved = np.array([ds.meta(i)["stages"][-1]["manipulated"] for i in range(len(ds))])
+    assert w[task == "grasp"].sum() == pytest.approx(w[task == "mug_on_rack"].sum())  # the tasks' shares kept
+    grasp_racks = w[(task == "grasp") & (moved == "rack")]
+    grasp_mugs = w[(task == "grasp") & (moved == "mug")]
+    assert len(grasp_racks) == len(grasp_mugs) == 4 and np.allclose(grasp_racks, 3 * grasp_mugs)
+    plain = ComokDataset(tmp_path / "ds", replace(cfg, object_weights=None)).sample_weights()
+    assert np.allclose(plain[task == "grasp"], plain[task == "grasp"][0])  # all alike without them
+    with pytest.raises(InvalidInputError, match="object_weights"):
+        LoaderConfig(object_weights={"box": 0.0})
+
+
+def test_scene_object_is_the_moved_object_or_what_a_grasp_picks_up() -> None:
+    from comok.data.schema import scene_object
+
+    assert scene_object(("gripper",), ("box",)) == "box"
+    assert scene_object(("gripper", "bottle"), ("bottle", "table")) == "bottle"
+    assert scene_object(("gripper",), (None,)) == "-"
+
+
 def test_worker_processes_give_the_same_batches(single: Path) -> None:
     a = list(make_loader(single, LoaderConfig(), batch_size=4, num_workers=0))
     b = list(make_loader(single, LoaderConfig(), batch_size=4, num_workers=2))

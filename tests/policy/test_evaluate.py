@@ -116,19 +116,6 @@ def test_placement_valid_ratio_by_the_three_criteria(tmp_path: Path) -> None:
     assert cells[" three criteria, refined "].strip() == "75%" and cells[" valid, refined "].strip() == "67%"
 
 
-def test_scene_object_is_the_moved_object_or_what_a_grasp_picks_up() -> None:
-    from types import SimpleNamespace
-
-    from comok.policy.evaluate import scene_object
-
-    def record(moved: tuple[str, ...], env: tuple[str | None, ...]) -> Any:
-        return SimpleNamespace(stage_manipulated=moved, stage_env=env)
-
-    assert scene_object(record(("gripper",), ("box",))) == "box"
-    assert scene_object(record(("gripper", "bottle"), ("bottle", "table"))) == "bottle"
-    assert scene_object(record(("gripper",), (None,))) == "-"
-
-
 def test_valid_ratios_by_object_get_their_own_table(tmp_path: Path) -> None:
     from comok.policy.evaluate import write_report
 

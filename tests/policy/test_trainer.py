@@ -187,6 +187,9 @@ def test_run_config_from_dict_rejects_unknown_keys() -> None:
     with pytest.raises(InvalidInputError, match=r"train\.affordance_weight"):
         TrainConfig(affordance_weight=0.0)
     assert RunConfig.from_dict({"train": {"affordance_weight": 3}}).train.affordance_weight == 3
+    with pytest.raises(InvalidInputError, match=r"train\.object_weights\['box'\]"):
+        TrainConfig(object_weights={"box": -1.0})
+    assert RunConfig.from_dict({"train": {"object_weights": {"box": 3}}}).train.object_weights == {"box": 3}
 
 
 def test_lr_factor_warms_up_linearly_then_follows_a_cosine() -> None:
@@ -210,7 +213,8 @@ def test_configs_in_the_repository_load(name: str) -> None:
     cfg = load_run_config(Path(__file__).parents[2] / "configs" / name)  # validates every section
     # what docs/policy.md says of them
     assert cfg.policy.pose_fourier == name.startswith("finetune")
-    patched = ("finetune_patch.json", "finetune_patch_pointnet.json", "finetune_patch_grasp.json")
+    grasp = ("finetune_patch_grasp.json", "finetune_patch_grasp_long.json", "finetune_patch_objects.json")
+    patched = ("finetune_patch.json", "finetune_patch_pointnet.json", *grasp)
     canonical = ("finetune_canonical.json", "finetune_grasp.json", *patched)
     later = ("finetune_keypoint.json", "finetune_rotation.json", "finetune_relative.json", *canonical)
     assert (cfg.train.affordance_weight > 1) == (name in later)

@@ -32,7 +32,7 @@ import torch
 from numpy.typing import NDArray
 
 from comok.data import schema as keys
-from comok.data.schema import NO_INSTANCE, SPLITS, SampleRecord, task_index
+from comok.data.schema import NO_INSTANCE, SPLITS, SampleRecord, scene_object, task_index
 from comok.data.store import DatasetStore, ShardReader
 from comok.errors import InvalidInputError
 from comok.tasks import TASK_NAMES, check_task_name
@@ -68,6 +68,9 @@ class LoaderConfig:
         tasks: Tasks to use (None = all present); splits: which splits.
         task_weights: Task -> mixing weight (a task's share of drawn samples is its weight over
             the sum); None = natural proportions. Tasks left out get weight 0.
+        object_weights: Object -> weight of its scenes within their task (the object a scene is
+            about, :func:`comok.data.schema.scene_object`: a grasp's object, a placement's moved
+            object); objects left out weigh 1, and every task keeps its share. None = all alike.
         s_max, k_max: Padding sizes for stages and frames per stage.
         normalize: Centre and scale the scene; scale: fixed scale [m] (None = per-scene radius).
         augment: Augmentation, or None for none.
@@ -77,6 +80,7 @@ class LoaderConfig:
     tasks: tuple[str, ...] | None = None
     splits: tuple[str, ...] = ("train",)
     task_weights: Mapping[str, float] | None = None
+    object_weights: Mapping[str, float] | None = None
     s_max: int = 3
     k_max: int = 3
     normalize: bool = True
@@ -103,6 +107,9 @@ class LoaderConfig:
                     raise InvalidInputError(f"task_weights[{t!r}]", f"must be a finite number >= 0, got {w!r}")
             if sum(self.task_weights.values()) <= 0:
                 raise InvalidInputError("task_weights", "all weights are 0", "give at least one task a weight > 0")
+        for name, w in (self.object_weights or {}).items():
+            if not (isinstance(w, int | float) and math.isfinite(w) and w > 0):
+                raise InvalidInputError(f"object_weights[{name!r}]", f"must be a finite number > 0, got {w!r}")
 
 
 # ---- geometry helpers (numpy; also used at inference) ----------------------------------------
@@ -235,19 +242,30 @@ class ComokDataset(torch.utils.data.Dataset[dict[str, Any]]):
         return self._reader(store, shard).record(pos)
 
     def sample_weights(self) -> NDArray[np.float64]:
-        """Per-sample draw weight giving each task its share of :attr:`LoaderConfig.task_weights`."""
+        """Per-sample draw weight giving each task its share of :attr:`LoaderConfig.task_weights`
+        and, within a task, each object its :attr:`LoaderConfig.object_weights`."""
         counts = np.bincount(self.task_ids, minlength=len(TASK_NAMES)).astype(np.float64)
         if self.config.task_weights is None:
-            return np.ones(len(self), np.float64)
-        w = np.zeros(len(TASK_NAMES))
-        for task, weight in self.config.task_weights.items():
-            if weight > 0 and counts[task_index(task)] == 0:
-                roots = ", ".join(str(s.root) for s in self.stores)
-                raise InvalidInputError(
-                    f"task_weights[{task!r}]", f"no {task} samples in {roots}", "generate them or set its weight to 0"
-                )
-            w[task_index(task)] = weight / max(counts[task_index(task)], 1.0)
-        return w[self.task_ids]
+            w = counts.copy()  # natural proportions
+        else:
+            w = np.zeros(len(TASK_NAMES))
+            for task, weight in self.config.task_weights.items():
+                if weight > 0 and counts[task_index(task)] == 0:
+                    roots = ", ".join(str(s.root) for s in self.stores)
+                    raise InvalidInputError(
+                        f"task_weights[{task!r}]",
+                        f"no {task} samples in {roots}",
+                        "generate them or set its weight to 0",
+                    )
+                w[task_index(task)] = weight
+        within = np.ones(len(self), np.float64)
+        if self.config.object_weights:
+            stages = [self.meta(i)["stages"] for i in range(len(self))]
+            names = [scene_object([st["manipulated"] for st in ss], [st.get("env") for st in ss]) for ss in stages]
+            within = np.array([self.config.object_weights.get(n, 1.0) for n in names], np.float64)
+        totals = np.bincount(self.task_ids, weights=within, minlength=len(TASK_NAMES))
+        # a task's weight spread over its samples in proportion to their object weights
+        return w[self.task_ids] * within / np.maximum(totals[self.task_ids], 1e-12)
 
     def __getitem__(self, i: int) -> dict[str, Any]:
         cfg = self.config

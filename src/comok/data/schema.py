@@ -13,7 +13,7 @@ Batch keys are the constants below; :data:`BATCH_TABLE` gives shape, dtype and m
 from __future__ import annotations
 
 import json
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -120,6 +120,14 @@ class SceneSample:
     objects: Mapping[str, str] = field(default_factory=dict)
     object_only: bool = False
     source: str = "comok.worlds"
+
+
+def scene_object(manipulated: Sequence[str], env: Sequence[str | None]) -> str:
+    """The object a scene is about, from its stages' o_manipulated and o_env: the last stage's
+    moved object, or for a gripper stage its o_env (what a grasp picks up); ``"-"`` when neither
+    names one."""
+    moved, target = manipulated[-1], env[-1]
+    return moved if moved != GRIPPER else (target or "-")
 
 
 @dataclass(frozen=True, eq=False)

@@ -52,7 +52,7 @@ from numpy.typing import NDArray
 
 from comok.action import ActionChain
 from comok.data.loader import ComokDataset, LoaderConfig, collate
-from comok.data.schema import SampleRecord
+from comok.data.schema import SampleRecord, scene_object
 from comok.errors import InvalidInputError
 from comok.fileio import atomic_write_text
 from comok.geometry.numpy_api import inverse
@@ -137,13 +137,6 @@ def summary(values: NDArray[np.float64]) -> dict[str, float]:
         "median": float(np.median(values)),
         "p90": float(np.percentile(values, 90)),
     }
-
-
-def scene_object(record: SampleRecord) -> str:
-    """The object a scene is about: its last stage's moved object, or for a gripper stage its
-    o_env (the object a grasp picks up); ``"-"`` when neither names one."""
-    moved, env = record.stage_manipulated[-1], record.stage_env[-1]
-    return moved if moved != "gripper" else (env or "-")
 
 
 def executed_once(outcome: dict[int, bool], record: SampleRecord, chain: ActionChain) -> bool:
@@ -264,7 +257,8 @@ def evaluate_task(
         if task in DENSE:
             ok = [executed_once(outcome, record, c) for c in chains[: cfg.check]]  # the top in rank order
             per = by_object.setdefault(
-                scene_object(record), dict.fromkeys(("scenes", "checked", "valid", "refined", "valid_gc"), 0)
+                scene_object(record.stage_manipulated, record.stage_env),
+                dict.fromkeys(("scenes", "checked", "valid", "refined", "valid_gc"), 0),
             )
             per["scenes"], per["checked"], per["valid"] = (
                 per["scenes"] + 1,

@@ -53,7 +53,10 @@ class TrainConfig:
     lr, weight_decay, warmup (steps), min_lr_ratio (cosine floor), grad_clip (global norm).
     ema_decay: EMA of the weights (what is saved as the model); checkpoint_every, log_every: steps.
     workers: DataLoader processes per rank (grouping and augmentation run there).
-    task_weights: task -> mixing weight (None: natural proportions). seed: everything random.
+    task_weights: task -> mixing weight (None: natural proportions). object_weights: object ->
+    weight of its scenes within their task (:attr:`comok.data.loader.LoaderConfig.object_weights`;
+    e.g. ``{"box": 3}`` draws a task's box scenes three times as often as its others). seed:
+    everything random.
     affordance_weight: loss weight of the held-object stages' keypoint slots (``T_affordance``)
     relative to the frame slots (1: all slots alike).
     """
@@ -71,6 +74,7 @@ class TrainConfig:
     log_every: int = 25
     workers: int = 1
     task_weights: Mapping[str, float] | None = None
+    object_weights: Mapping[str, float] | None = None
     seed: int = 0
     affordance_weight: float = 1.0
 
@@ -90,6 +94,9 @@ class TrainConfig:
             raise InvalidInputError("train.ema_decay", f"must be in [0, 1), got {self.ema_decay!r}")
         for t in self.task_weights or {}:
             check_task_name(t)
+        for name, w in (self.object_weights or {}).items():
+            if not (isinstance(w, int | float) and math.isfinite(w) and w > 0):
+                raise InvalidInputError(f"train.object_weights[{name!r}]", f"must be a finite number > 0, got {w!r}")
 
 
 INIT_KEYS = ("init_from", "init_step")
@@ -306,7 +313,12 @@ def train(
         raise InvalidInputError("train.batch_size", f"{tc.batch_size} is not divisible by {world} processes")
 
     loader_cfg = LoaderConfig(
-        s_max=cfg.policy.s_max, k_max=cfg.policy.k_max, augment=cfg.augment, seed=tc.seed, task_weights=tc.task_weights
+        s_max=cfg.policy.s_max,
+        k_max=cfg.policy.k_max,
+        augment=cfg.augment,
+        seed=tc.seed,
+        task_weights=tc.task_weights,
+        object_weights=tc.object_weights,
     )
     dataset = ComokDataset(data, loader_cfg)
     if len(dataset) == 0:
