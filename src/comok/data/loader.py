@@ -107,9 +107,14 @@ class LoaderConfig:
                     raise InvalidInputError(f"task_weights[{t!r}]", f"must be a finite number >= 0, got {w!r}")
             if sum(self.task_weights.values()) <= 0:
                 raise InvalidInputError("task_weights", "all weights are 0", "give at least one task a weight > 0")
-        for name, w in (self.object_weights or {}).items():
-            if not (isinstance(w, int | float) and math.isfinite(w) and w > 0):
-                raise InvalidInputError(f"object_weights[{name!r}]", f"must be a finite number > 0, got {w!r}")
+        check_object_weights(self.object_weights)
+
+
+def check_object_weights(weights: Mapping[str, float] | None, where: str = "object_weights") -> None:
+    """Refuse an object weight that is not a finite number > 0, naming it (``where[name]``)."""
+    for name, w in (weights or {}).items():
+        if not (isinstance(w, int | float) and math.isfinite(w) and w > 0):
+            raise InvalidInputError(f"{where}[{name!r}]", f"must be a finite number > 0, got {w!r}")
 
 
 # ---- geometry helpers (numpy; also used at inference) ----------------------------------------

@@ -260,11 +260,9 @@ def evaluate_task(
                 scene_object(record.stage_manipulated, record.stage_env),
                 dict.fromkeys(("scenes", "checked", "valid", "refined", "valid_gc"), 0),
             )
-            per["scenes"], per["checked"], per["valid"] = (
-                per["scenes"] + 1,
-                per["checked"] + len(ok),
-                per["valid"] + sum(ok),
-            )
+            per["scenes"] += 1
+            per["checked"] += len(ok)
+            per["valid"] += sum(ok)
             n["valid"], n["checked"], n["top"] = n["valid"] + sum(ok), n["checked"] + len(ok), n["top"] + int(ok[0])
             n["executed"] += 1
             if cfg.refine:

@@ -33,7 +33,7 @@ import torch
 import torch.distributed as dist
 from torch import nn
 
-from comok.data.loader import AugmentConfig, ComokDataset, LoaderConfig, collate
+from comok.data.loader import AugmentConfig, ComokDataset, LoaderConfig, check_object_weights, collate
 from comok.errors import InvalidInputError
 from comok.fileio import atomic_write_text
 from comok.policy import checkpoint as ckpt
@@ -94,9 +94,7 @@ class TrainConfig:
             raise InvalidInputError("train.ema_decay", f"must be in [0, 1), got {self.ema_decay!r}")
         for t in self.task_weights or {}:
             check_task_name(t)
-        for name, w in (self.object_weights or {}).items():
-            if not (isinstance(w, int | float) and math.isfinite(w) and w > 0):
-                raise InvalidInputError(f"train.object_weights[{name!r}]", f"must be a finite number > 0, got {w!r}")
+        check_object_weights(self.object_weights, "train.object_weights")
 
 
 INIT_KEYS = ("init_from", "init_step")
