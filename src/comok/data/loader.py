@@ -269,8 +269,8 @@ class ComokDataset(torch.utils.data.Dataset[dict[str, Any]]):
             names = [scene_object([st["manipulated"] for st in ss], [st.get("env") for st in ss]) for ss in stages]
             within = np.array([self.config.object_weights.get(n, 1.0) for n in names], np.float64)
         totals = np.bincount(self.task_ids, weights=within, minlength=len(TASK_NAMES))
-        # a task's weight spread over its samples in proportion to their object weights
-        return w[self.task_ids] * within / np.maximum(totals[self.task_ids], 1e-12)
+        # a task's weight spread over its samples in proportion to their object weights (all > 0)
+        return w[self.task_ids] * within / totals[self.task_ids]
 
     def __getitem__(self, i: int) -> dict[str, Any]:
         cfg = self.config

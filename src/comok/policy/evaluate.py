@@ -231,9 +231,9 @@ def evaluate_task(
     from tqdm import tqdm
 
     errors: dict[str, list[float]] = {}
-    counted = ("valid", "checked", "top", "executed", "refined", "valid_gc", "top_gc", "criteria", "criteria_refined")
-    n = dict.fromkeys((*counted, "judged"), 0)
-    by_object: dict[str, dict[str, int]] = {}  # object -> scenes and the dense counts of its scenes
+    n = dict.fromkeys(("top", "executed", "top_gc", "criteria", "criteria_refined", "judged"), 0)
+    dense = ("scenes", "checked", "valid", "refined", "valid_gc")
+    by_object: dict[str, dict[str, int]] = {}  # object -> its scenes' dense counts (the task's: their sums)
     for k, i in enumerate(tqdm(indices, desc=f"eval {task}", disable=not progress)):
         record = dataset.record(i)
         batch = collate([dataset[i]])
@@ -257,21 +257,18 @@ def evaluate_task(
         if task in DENSE:
             ok = [executed_once(outcome, record, c) for c in chains[: cfg.check]]  # the top in rank order
             per = by_object.setdefault(
-                scene_object(record.stage_manipulated, record.stage_env),
-                dict.fromkeys(("scenes", "checked", "valid", "refined", "valid_gc"), 0),
+                scene_object(record.stage_manipulated, record.stage_env), dict.fromkeys(dense, 0)
             )
             per["scenes"] += 1
             per["checked"] += len(ok)
             per["valid"] += sum(ok)
-            n["valid"], n["checked"], n["top"] = n["valid"] + sum(ok), n["checked"] + len(ok), n["top"] + int(ok[0])
-            n["executed"] += 1
+            n["top"], n["executed"] = n["top"] + int(ok[0]), n["executed"] + 1
             if cfg.refine:
-                good = sum(executed_once(outcome, record, c) for c in refined[: cfg.check])
-                n["refined"], per["refined"] = n["refined"] + good, per["refined"] + good
+                per["refined"] += sum(executed_once(outcome, record, c) for c in refined[: cfg.check])
             if cfg.grasp_check:
                 ok = [executed_once(outcome, record, c) for c in ordered[: cfg.check]]
-                n["valid_gc"], n["top_gc"] = n["valid_gc"] + sum(ok), n["top_gc"] + int(ok[0])
                 per["valid_gc"] += sum(ok)
+                n["top_gc"] += int(ok[0])
         elif cfg.execute_sparse:
             n["top"], n["executed"] = n["top"] + int(executed_once(outcome, record, chains[0])), n["executed"] + 1
             if cfg.grasp_check:
@@ -281,12 +278,8 @@ def evaluate_task(
         result[key] = summary(np.asarray(values))
     result["raw"] = dict(errors)
     if task in DENSE:
-        result["valid_ratio"] = n["valid"] / max(n["checked"], 1)
-        result["checked"] = n["checked"]
-        if cfg.refine:
-            result["valid_ratio_refined"] = n["refined"] / max(n["checked"], 1)
-        if cfg.grasp_check:
-            result["valid_ratio_checked"] = n["valid_gc"] / max(n["checked"], 1)
+        total = {key: sum(c[key] for c in by_object.values()) for key in dense}
+        result.update(ratios(total, cfg), checked=total["checked"])
         result["valid_by_object"] = {
             name: {"scenes": c["scenes"], **ratios(c, cfg)} for name, c in sorted(by_object.items())
         }
