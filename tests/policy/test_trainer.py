@@ -230,18 +230,21 @@ def test_denoising_report_of_a_run(
 ) -> None:
     from comok.cli.main import main
     from comok.data.loader import ComokDataset, LoaderConfig
-    from comok.policy.denoising_report import COMPONENTS, denoising_errors, slot_names
+    from comok.policy.denoising_report import COMPONENTS, IDEAL, denoising_errors, slot_names
 
     monkeypatch.setattr(text_module, "_MODEL", FakeSentenceModel())
     policy = load_policy(runs.whole)
     dataset = ComokDataset(runs.data, LoaderConfig(splits=("train",), augment=None, s_max=TINY.s_max))
     # a network that outputs the zero vector scores 1 per component at small levels: the target is the noise
     monkeypatch.setattr(policy.model, "denoise", lambda memory, T, s: torch.zeros(*T.shape[:3], 6))
-    errors, real = denoising_errors(policy, dataset, list(range(8)), levels=(0.01,), draws=64, seed=3)
+    errors, ideal, real = denoising_errors(policy, dataset, list(range(8)), levels=(0.01,), draws=64, seed=3)
     assert errors.shape == (1, TINY.num_pose_tokens, 7)  # the six components, then t_blind
+    assert ideal.shape == (1, TINY.num_pose_tokens, 6)
     assert real.tolist() == [False, True, True, False, True, True, True, True, False, False, False, False]
     assert bool((abs(errors[0, real] - 1.0) < 0.25).all()), errors[0, real]
-    assert bool(np.isnan(errors[0, ~real]).all())
+    # at so small a level the noisy chain names its label: the ideal denoiser is near exact
+    assert bool((ideal[0, real] < 0.05).all()), ideal[0, real]
+    assert bool(np.isnan(errors[0, ~real]).all()) and bool(np.isnan(ideal[0, ~real]).all())
     monkeypatch.undo()
     monkeypatch.setattr(text_module, "_MODEL", FakeSentenceModel())
     # the command: a table per task with the real slots, the JSON and the plot
@@ -272,8 +275,9 @@ def test_denoising_report_of_a_run(
     entry = report["tasks"]["mug_on_rack"]
     names = slot_names(TINY.s_max, TINY.k_max)
     assert entry["scenes"] == 4 and entry["slots"] == [names[i] for i in (1, 2, 4, 5, 6, 7)]
-    figures = [v for by_level in entry["errors"].values() for comp in by_level.values() for v in comp.values()]
-    assert len(figures) == 6 * 2 * len(COMPONENTS) and all(math.isfinite(v) and v >= 0 for v in figures)
+    cells = [comp for by_level in entry["errors"].values() for comp in by_level.values()]
+    figures = [comp[c] for comp in cells for c in COMPONENTS] + [comp["ideal"][c] for comp in cells for c in IDEAL]
+    assert len(figures) == 6 * 2 * (len(COMPONENTS) + len(IDEAL)) and all(math.isfinite(v) and v >= 0 for v in figures)
     assert "| s1 frame 2 | 0.5 |" in (out / "denoising.md").read_text() and (out / "denoising.png").stat().st_size > 0
     # bad input: a clear message, not a trace
     base = ["eval", "denoising", "--checkpoint", str(runs.whole), "--data", str(runs.data), "--split", "train"]

@@ -22,8 +22,14 @@ the pose's own rotation (a cable's insert frame at the slot end its yaw points a
 the sampler cannot use: its rotations at those levels are still random, so such a network puts
 its candidates on a ring around the goal, at the angle of their random yaw.
 
-Writes ``denoising.md`` (one table per task), ``denoising.json`` (every figure) and
-``denoising.png`` (the tables as heat maps).
+Beside each of the six components stands the *ideal* denoiser's error on the same noise draws
+(:mod:`comok.policy.ideal`: the posterior mean of the target over the scene's label set, what the
+loss is minimised by): the floor no training on these labels goes under. The network's excess
+over it is what it has still to learn; a component at 1 whose ideal is 1 too has nothing to learn
+there (the noisy pose does not tell the labels apart).
+
+Writes ``denoising.md`` (one table per task, cells ``network / ideal``), ``denoising.json`` (every
+figure) and ``denoising.png`` (the network's and the ideal's errors as heat maps).
 """
 
 from __future__ import annotations
@@ -43,11 +49,14 @@ from comok.fileio import atomic_write_bytes, atomic_write_text
 from comok.geometry.so3 import random_rotation
 from comok.policy.checkpoint import LoadedPolicy
 from comok.policy.diffusion import NoiseSchedule, add_noise
+from comok.policy.ideal import ideal_errors, label_tokens
 from comok.policy.model import pose_valid
 from comok.policy.objective import inputs_from_batch, target_poses
 
 LEVELS = (0.01, 0.03, 0.1, 0.3)
 COMPONENTS = ("t_x", "t_y", "t_z", "r_x", "r_y", "r_z", "t_blind")
+IDEAL = COMPONENTS[:6]
+"""The components the ideal denoiser is given for (``t_blind`` has none: its poses are not the noise model's)."""
 BATCH = 8  # scenes per network call
 
 
@@ -64,11 +73,12 @@ def denoising_errors(
     levels: Sequence[float] = LEVELS,
     draws: int = 8,
     seed: int = 0,
-) -> tuple[NDArray[np.float64], NDArray[np.bool_]]:
+) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.bool_]]:
     """Mean squared error ``(len(levels), L, 7)`` of the denoising vector over the scenes
     ``indices`` and ``draws`` noise draws each (:data:`COMPONENTS`: the six components, then
-    ``t_blind``), and the slots real in any of them ``(L,)``. Slots real in only some scenes are
-    averaged over those."""
+    ``t_blind``), the ideal denoiser's ``(len(levels), L, 6)`` on the same draws
+    (:mod:`comok.policy.ideal`), and the slots real in any of them ``(L,)``. Slots real in only
+    some scenes are averaged over those."""
     if not indices:
         raise InvalidInputError("indices", "no scenes to evaluate", "pass at least one sample index")
     if draws < 1:
@@ -80,9 +90,15 @@ def denoising_errors(
     gen_blind = torch.Generator().manual_seed(seed + 1)  # its own stream: the other figures keep their draws
     L = cfg.num_pose_tokens
     total = np.zeros((len(levels), L, len(COMPONENTS)))
+    total_ideal = np.zeros((len(levels), L, len(IDEAL)))
     count = np.zeros(L)
     for start in range(0, len(indices), BATCH):
-        batch = collate([dataset[i] for i in indices[start : start + BATCH]])
+        chunk = indices[start : start + BATCH]
+        items = [dataset[i] for i in chunk]
+        labels = [
+            label_tokens(dataset.record(i), item, cfg.s_max, cfg.k_max) for i, item in zip(chunk, items, strict=True)
+        ]
+        batch = collate(items)
         x = inputs_from_batch(batch, policy.texts)
         T0 = target_poses(batch)
         B = T0.shape[0]
@@ -99,10 +115,15 @@ def denoising_errors(
             err_blind = ((model.denoise(memory, blind, s)[..., :3] - target[..., :3]) ** 2).mean((1, -1)).numpy()
             err = np.concatenate((err, err_blind[..., None]), axis=-1)
             total[a] += (err * valid[..., None]).sum(0)
+            for b in range(B):
+                ok = torch.from_numpy(valid[b])
+                ideal = ideal_errors(T_s[b], target[b], labels[b], ok, level, schedule)  # (L, 6)
+                total_ideal[a] += ideal * valid[b][:, None]
         count += valid.sum(0)
     real = count > 0
-    out = np.where(real[None, :, None], total / np.maximum(count, 1)[None, :, None], np.nan)
-    return out, real
+    per = np.maximum(count, 1)[None, :, None]
+    out = np.where(real[None, :, None], total / per, np.nan)
+    return out, np.where(real[None, :, None], total_ideal / per, np.nan), real
 
 
 def task_report(
@@ -111,7 +132,7 @@ def task_report(
     from comok.policy.evaluate import task_indices
 
     indices = task_indices(dataset, task, scenes)
-    errors, real = denoising_errors(policy, dataset, indices, levels, draws, seed)
+    errors, ideal, real = denoising_errors(policy, dataset, indices, levels, draws, seed)
     names = slot_names(policy.model.cfg.s_max, policy.model.cfg.k_max)
     slots = [int(i) for i in np.flatnonzero(real)]
     return {
@@ -119,7 +140,11 @@ def task_report(
         "slots": [names[i] for i in slots],
         "errors": {
             names[i]: {
-                f"{lv:g}": dict(zip(COMPONENTS, errors[a, i].tolist(), strict=True)) for a, lv in enumerate(levels)
+                f"{lv:g}": {
+                    **dict(zip(COMPONENTS, errors[a, i].tolist(), strict=True)),
+                    "ideal": dict(zip(IDEAL, ideal[a, i].tolist(), strict=True)),
+                }
+                for a, lv in enumerate(levels)
             }
             for i in slots
         },
@@ -135,15 +160,18 @@ def markdown(report: dict[str, Any]) -> str:
         "",
         "Mean squared error of the normalised denoising vector: 1 = nothing learnt (the target is the",
         "noise), 0 = exact; 0.5 = two slots sharing a clean value averaged without reading the scene.",
-        "Translations in the world frame, rotations about the noisy pose's own axes; t_blind: the",
-        "translation error with the noisy rotations replaced by random ones (see `docs/policy.md`).",
+        "Each cell: the network / the ideal denoiser of the scene's label set, the floor no training on",
+        "these labels goes under (`comok.policy.ideal`). Translations in the world frame, rotations about",
+        "the noisy pose's own axes; t_blind: the translation error with the noisy rotations replaced by",
+        "random ones (see `docs/policy.md`).",
     ]
     for task, entry in report["tasks"].items():
         lines += ["", f"## {task} ({entry['scenes']} scenes)", "", "| slot | level | " + " | ".join(COMPONENTS) + " |"]
         lines.append("|---|---|" + "---|" * len(COMPONENTS))
         for slot, by_level in entry["errors"].items():
             for level, comp in by_level.items():
-                lines.append(f"| {slot} | {level} | " + " | ".join(f"{comp[c]:.2f}" for c in COMPONENTS) + " |")
+                cells = [f"{comp[c]:.2f} / {comp['ideal'][c]:.2f}" for c in IDEAL] + [f"{comp['t_blind']:.2f}"]
+                lines.append(f"| {slot} | {level} | " + " | ".join(cells) + " |")
     lines += ["", "![denoising](denoising.png)", ""]
     return "\n".join(lines)
 
@@ -159,19 +187,20 @@ def plot(report: dict[str, Any], path: Path) -> None:
     tasks = list(report["tasks"].items())
     rows_max = max(sum(len(v) for v in entry["errors"].values()) for _, entry in tasks)
     fig, axes = plt.subplots(
-        1, len(tasks), figsize=(4.0 * len(tasks) + 1.0, 0.16 * rows_max + 1.5), squeeze=False, layout="constrained"
+        2, len(tasks), figsize=(4.0 * len(tasks) + 1.0, 0.32 * rows_max + 2.5), squeeze=False, layout="constrained"
     )
-    for ax, (task, entry) in zip(axes[0], tasks, strict=True):
-        rows, labels = [], []
-        for slot, by_level in entry["errors"].items():
-            for level, comp in by_level.items():
-                rows.append([comp[c] for c in COMPONENTS])
-                labels.append(f"{slot} @ {level}")
-        image = ax.imshow(np.asarray(rows), vmin=0.0, vmax=1.0, cmap="viridis", aspect="auto")
-        ax.set_xticks(range(len(COMPONENTS)), COMPONENTS)
-        ax.set_yticks(range(len(labels)), labels, fontsize=6)
-        ax.set_title(task)
-    fig.colorbar(image, ax=axes[0].tolist(), shrink=0.5, label="mean squared error (1: nothing learnt)")
+    for col, (task, entry) in enumerate(tasks):
+        labels = [f"{slot} @ {level}" for slot, by_level in entry["errors"].items() for level in by_level]
+        per_level = [comp for by_level in entry["errors"].values() for comp in by_level.values()]
+        for ax, title, names, rows in (
+            (axes[0, col], task, COMPONENTS, [[comp[c] for c in COMPONENTS] for comp in per_level]),
+            (axes[1, col], f"{task}: ideal", IDEAL, [[comp["ideal"][c] for c in IDEAL] for comp in per_level]),
+        ):
+            image = ax.imshow(np.asarray(rows), vmin=0.0, vmax=1.0, cmap="viridis", aspect="auto")
+            ax.set_xticks(range(len(names)), names)
+            ax.set_yticks(range(len(labels)), labels, fontsize=6)
+            ax.set_title(title)
+    fig.colorbar(image, ax=axes.ravel().tolist(), shrink=0.5, label="mean squared error (1: nothing learnt)")
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=110)
     plt.close(fig)
