@@ -213,7 +213,12 @@ def test_configs_in_the_repository_load(name: str) -> None:
     cfg = load_run_config(Path(__file__).parents[2] / "configs" / name)  # validates every section
     # what docs/policy.md says of them
     assert cfg.policy.pose_fourier == name.startswith("finetune")
-    grasp = ("finetune_patch_grasp.json", "finetune_patch_grasp_long.json", "finetune_patch_objects.json")
+    grasp = (
+        "finetune_patch_grasp.json",
+        "finetune_patch_grasp_long.json",
+        "finetune_patch_objects.json",
+        "finetune_more_data.json",
+    )
     patched = ("finetune_patch.json", "finetune_patch_pointnet.json", *grasp)
     canonical = ("finetune_canonical.json", "finetune_grasp.json", *patched)
     later = ("finetune_keypoint.json", "finetune_rotation.json", "finetune_relative.json", *canonical)
@@ -286,3 +291,11 @@ def test_denoising_report_of_a_run(
     assert "levels: must be in (0, 1]" in capsys.readouterr().err
     assert main([*base, "--tasks", "pour", "--out", str(out)]) != 0
     assert "tasks present: ['mug_on_rack']" in capsys.readouterr().err
+    assert main([*base, "--objects", "box", "--out", str(out)]) != 0
+    assert "no mug_on_rack scene is about ['box']" in capsys.readouterr().err
+    # the scenes about one object: every mug-on-rack scene is about its mug
+    one = tmp_path / "mugs"
+    assert main([*base, "--objects", "mug", "--scenes", "2", "--levels", "0.1", "--draws", "1", "--out", str(one)]) == 0
+    mugs = json.loads((one / "denoising.json").read_text())
+    assert mugs["objects"] == ["mug"] and mugs["tasks"]["mug_on_rack"]["scenes"] == 2
+    assert "scenes about mug only" in (one / "denoising.md").read_text()

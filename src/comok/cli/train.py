@@ -70,6 +70,9 @@ def register(sub: Any) -> None:
     )
     d.add_argument("--draws", type=int, default=8, help="noise draws per scene and level (default 8)")
     d.add_argument("--seed", type=int, default=0)
+    d.add_argument(
+        "--objects", nargs="+", metavar="NAME", help="only the scenes about these objects (e.g. box: a grasp's object)"
+    )
     d.add_argument("--out", metavar="DIR", help="report folder (default RUN/denoising-<split>)")
     d.set_defaults(run=run_eval_denoising)
 
@@ -143,8 +146,9 @@ def run_eval_denoising(args: argparse.Namespace) -> int:
 
     policy = load_policy(args.checkpoint)
     out = Path(args.out) if args.out else Path(args.checkpoint) / f"denoising-{args.split}"
+    levels = tuple(args.levels or LEVELS)
     evaluate_denoising(
-        policy, args.data, out, args.split, args.tasks, args.scenes, tuple(args.levels or LEVELS), args.draws, args.seed
+        policy, args.data, out, args.split, args.tasks, args.scenes, levels, args.draws, args.seed, args.objects
     )
     print((out / "denoising.md").read_text("utf-8"))
     return 0

@@ -127,11 +127,22 @@ def denoising_errors(
 
 
 def task_report(
-    policy: LoadedPolicy, dataset: ComokDataset, task: str, scenes: int, levels: Sequence[float], draws: int, seed: int
+    policy: LoadedPolicy,
+    dataset: ComokDataset,
+    task: str,
+    scenes: int,
+    levels: Sequence[float],
+    draws: int,
+    seed: int,
+    objects: Sequence[str] | None = None,
 ) -> dict[str, Any]:
     from comok.policy.evaluate import task_indices
 
-    indices = task_indices(dataset, task, scenes)
+    indices = task_indices(dataset, task, scenes, objects)
+    if not indices:
+        raise InvalidInputError(
+            "objects", f"no {task} scene is about {sorted(objects or ())}", "name the objects its scenes are about"
+        )
     errors, ideal, real = denoising_errors(policy, dataset, indices, levels, draws, seed)
     names = slot_names(policy.model.cfg.s_max, policy.model.cfg.k_max)
     slots = [int(i) for i in np.flatnonzero(real)]
@@ -156,7 +167,8 @@ def markdown(report: dict[str, Any]) -> str:
         "# Denoising error per pose slot, component and noise level",
         "",
         f"checkpoint `{report['checkpoint']}` (step {report['step']}), split {report['split']}, seed {report['seed']}, "
-        f"{report['draws']} noise draws per scene and level, commit `{report['commit']}`.",
+        f"{report['draws']} noise draws per scene and level, commit `{report['commit']}`"
+        + (f", scenes about {', '.join(report['objects'])} only." if report.get("objects") else "."),
         "",
         "Mean squared error of the normalised denoising vector: 1 = nothing learnt (the target is the",
         "noise), 0 = exact; 0.5 = two slots sharing a clean value averaged without reading the scene.",
@@ -217,8 +229,11 @@ def evaluate_denoising(
     levels: Sequence[float] = LEVELS,
     draws: int = 8,
     seed: int = 0,
+    objects: Sequence[str] | None = None,
 ) -> dict[str, Any]:
-    """The report of the module docstring for ``split`` samples of ``data``, written into ``out``."""
+    """The report of the module docstring for ``split`` samples of ``data``, written into ``out``;
+    with ``objects``, of the scenes about one of them only (a grasp's object, a placement's moved
+    object: :func:`comok.data.schema.scene_object`)."""
     from comok.policy.evaluate import eval_dataset, git_commit
 
     if not levels or any(not 0 < lv <= 1 for lv in levels):
@@ -236,8 +251,9 @@ def evaluate_denoising(
         "seed": seed,
         "draws": draws,
         "levels": list(levels),
+        "objects": sorted(objects) if objects else None,
         "commit": git_commit(),
-        "tasks": {t: task_report(policy, dataset, t, scenes, levels, draws, seed) for t in (tasks or present)},
+        "tasks": {t: task_report(policy, dataset, t, scenes, levels, draws, seed, objects) for t in (tasks or present)},
     }
     folder = Path(out)
     folder.mkdir(parents=True, exist_ok=True)

@@ -181,9 +181,17 @@ def eval_dataset(
     return dataset, sorted({dataset.meta(i)["task"] for i in range(len(dataset))})
 
 
-def task_indices(dataset: ComokDataset, task: str, scenes: int) -> list[int]:
-    """The first ``scenes`` sample indices of ``task``."""
-    return [i for i in range(len(dataset)) if dataset.meta(i)["task"] == task][:scenes]
+def task_indices(dataset: ComokDataset, task: str, scenes: int, objects: Sequence[str] | None = None) -> list[int]:
+    """The first ``scenes`` sample indices of ``task``; with ``objects``, of its scenes about one of
+    them (:func:`comok.data.schema.scene_object`)."""
+
+    def about(i: int) -> str:
+        stages = dataset.meta(i)["stages"]
+        return scene_object([st["manipulated"] for st in stages], [st.get("env") for st in stages])
+
+    wanted = set(objects or ())
+    picked = [i for i in range(len(dataset)) if dataset.meta(i)["task"] == task and (not wanted or about(i) in wanted)]
+    return picked[:scenes]
 
 
 def evaluate_actions(
