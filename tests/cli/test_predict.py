@@ -45,8 +45,9 @@ def test_predict_writes_valid_chains(tmp_path: Path, capsys: pytest.CaptureFixtu
     scores = [c.score for c in chains.candidates]
     assert scores == sorted(scores, reverse=True)
     assert "mug_on_rack" in capsys.readouterr().out
-    # With the grasp check (the default) the same candidates come ordered by their grasps' clearance.
-    assert main([*args, "--candidates", "6", "--steps", "4"]) == 0
+    # With the grasp check (on by default) the same candidates come ordered by their grasps'
+    # clearance; the env check, which may move some behind, is off here to see the grasp check alone
+    assert main([*args, "--candidates", "6", "--steps", "4", "--no-env-check"]) == 0
     checked = load_chains(out).candidates
     assert sorted(c.score for c in checked) == sorted(scores)
     clearance = [chain_clearance(c, tabletop().points) for c in checked]
