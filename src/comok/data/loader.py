@@ -242,6 +242,12 @@ class ComokDataset(torch.utils.data.Dataset[dict[str, Any]]):
         meta: dict[str, Any] = self.stores[store].sample_metas(shard)[pos]
         return meta
 
+    def scene_object(self, i: int) -> str:
+        """The object sample ``i`` is about (:func:`comok.data.schema.scene_object`), from its
+        stored metadata."""
+        stages = self.meta(i)["stages"]
+        return scene_object([st["manipulated"] for st in stages], [st.get("env") for st in stages])
+
     def record(self, i: int) -> SampleRecord:
         store, shard, pos = self.entries[i]
         return self._reader(store, shard).record(pos)
@@ -265,8 +271,7 @@ class ComokDataset(torch.utils.data.Dataset[dict[str, Any]]):
                 w[task_index(task)] = weight
         within = np.ones(len(self), np.float64)
         if self.config.object_weights:
-            stages = [self.meta(i)["stages"] for i in range(len(self))]
-            names = [scene_object([st["manipulated"] for st in ss], [st.get("env") for st in ss]) for ss in stages]
+            names = [self.scene_object(i) for i in range(len(self))]
             within = np.array([self.config.object_weights.get(n, 1.0) for n in names], np.float64)
         totals = np.bincount(self.task_ids, weights=within, minlength=len(TASK_NAMES))
         # a task's weight spread over its samples in proportion to their object weights (all > 0)

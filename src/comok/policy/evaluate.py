@@ -185,12 +185,12 @@ def task_indices(dataset: ComokDataset, task: str, scenes: int, objects: Sequenc
     """The first ``scenes`` sample indices of ``task``; with ``objects``, of its scenes about one of
     them (:func:`comok.data.schema.scene_object`)."""
 
-    def about(i: int) -> str:
-        stages = dataset.meta(i)["stages"]
-        return scene_object([st["manipulated"] for st in stages], [st.get("env") for st in stages])
-
     wanted = set(objects or ())
-    picked = [i for i in range(len(dataset)) if dataset.meta(i)["task"] == task and (not wanted or about(i) in wanted)]
+    picked = [
+        i
+        for i in range(len(dataset))
+        if dataset.meta(i)["task"] == task and (not wanted or dataset.scene_object(i) in wanted)
+    ]
     return picked[:scenes]
 
 
