@@ -52,7 +52,7 @@ from numpy.typing import NDArray
 
 from comok.action import ActionChain
 from comok.data.loader import ComokDataset, LoaderConfig, collate
-from comok.data.schema import SampleRecord, scene_object
+from comok.data.schema import SampleRecord
 from comok.errors import InvalidInputError
 from comok.fileio import atomic_write_text
 from comok.geometry.numpy_api import inverse
@@ -184,7 +184,6 @@ def eval_dataset(
 def task_indices(dataset: ComokDataset, task: str, scenes: int, objects: Sequence[str] | None = None) -> list[int]:
     """The first ``scenes`` sample indices of ``task``; with ``objects``, of its scenes about one of
     them (:func:`comok.data.schema.scene_object`)."""
-
     wanted = set(objects or ())
     picked = [
         i
@@ -264,9 +263,7 @@ def evaluate_task(
         ordered = order_candidates(refined, cloud, record.stage_env).chains if cfg.grasp_check else []
         if task in DENSE:
             ok = [executed_once(outcome, record, c) for c in chains[: cfg.check]]  # the top in rank order
-            per = by_object.setdefault(
-                scene_object(record.stage_manipulated, record.stage_env), dict.fromkeys(dense, 0)
-            )
+            per = by_object.setdefault(dataset.scene_object(i), dict.fromkeys(dense, 0))
             per["scenes"] += 1
             per["checked"] += len(ok)
             per["valid"] += sum(ok)

@@ -73,7 +73,12 @@ def log_likelihood(
 ) -> torch.Tensor:
     """``log p(T_s | T_k)`` up to a constant, ``(..., C)``: noisy chains ``T_s (..., L, 4, 4)``,
     label chains ``labels (C, L, 4, 4)``, the real slots ``real (L,)`` bool (module docstring)."""
-    v = tangent_between(T_s[..., None, :, :, :], labels)  # (..., C, L, 6)
+    return likelihood_of_steps(tangent_between(T_s[..., None, :, :, :], labels), real, sigma_t, sigma_r)
+
+
+def likelihood_of_steps(v: torch.Tensor, real: torch.Tensor, sigma_t: float, sigma_r: float) -> torch.Tensor:
+    """:func:`log_likelihood` from the steps ``v = log(T_s^-1 T_k)`` ``(..., C, L, 6)`` themselves,
+    so that a caller that needs them too takes the logarithms once."""
     theta = v[..., 3:].norm(dim=-1)
     # theta^2 / (2 (1 - cos theta)) = (theta / 2)^2 / sin(theta / 2)^2, which is 1 at theta = 0
     half = theta / 2
@@ -92,9 +97,9 @@ def ideal_vectors(
     ``level``, for the label chains ``labels (C, L, 4, 4)`` with real slots ``real (L,)``."""
     s = torch.tensor(float(level), dtype=T_s.dtype)
     sigma_t, sigma_r = (float(x) for x in schedule.sigmas(s))
-    w = torch.softmax(log_likelihood(T_s, labels, real, sigma_t, sigma_r), dim=-1)  # (..., C)
-    targets = normalise(tangent_between(T_s[..., None, :, :, :], labels), s, schedule)  # (..., C, L, 6)
-    ideal: torch.Tensor = (w[..., None, None] * targets).sum(-3)
+    steps = tangent_between(T_s[..., None, :, :, :], labels)  # (..., C, L, 6): weights and targets both
+    w = torch.softmax(likelihood_of_steps(steps, real, sigma_t, sigma_r), dim=-1)  # (..., C)
+    ideal: torch.Tensor = (w[..., None, None] * normalise(steps, s, schedule)).sum(-3)
     return ideal
 
 
