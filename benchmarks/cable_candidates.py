@@ -91,7 +91,7 @@ def measure(model: str, data: list[str], scenes: int, candidates: int) -> dict[s
         figures = placement(np.stack([c.stages[-1].T_action_seq[-1] for c in chains]), truth)
         x = inputs_from_batch(batch, policy.texts)
         turn = np.eye(4)[None]
-        turn[0, :3, :3] = scene_turn(x)[0].numpy()
+        turn[0, :3, :3] = scene_turn(x, policy.model.cfg.canonical_frame)[0].numpy()
         figures["canonical_axis_deg"] = yaw_to_axis(turn, truth)
         for key, values in figures.items():
             found.setdefault(key, []).extend(values.tolist())

@@ -462,16 +462,17 @@ def turned_about_z(x: PolicyInputs, T: torch.Tensor, angle: torch.Tensor) -> Tur
     return replace(x, points=x.points @ Rz.transpose(-1, -2)), T2, Rz
 
 
-def test_canonical_yaw_makes_the_model_invariant_to_turning_the_scene(reference: Reference) -> None:
+@pytest.mark.parametrize("frame", ["axis", "faces"])
+def test_canonical_yaw_makes_the_model_invariant_to_turning_the_scene(reference: Reference, frame: str) -> None:
     """Scene and poses turned together about the vertical: the translation part of the vector
     turns with them and the rotation part (each pose's own frame) stays; without the option the
     network is not invariant. Turns stay off the half-turn cut of the axis angle."""
     from comok.policy.trainer import load_extended
 
     m, x, T, s, v = reference
-    canon = ComokPolicy(replace(TINY, canonical_yaw=True)).eval()
+    canon = ComokPolicy(replace(TINY, canonical_yaw=True, canonical_frame=frame)).eval()
     load_extended(canon, m)
-    turn = scene_turn(x)
+    turn = scene_turn(x, frame)
     seen = torch.atan2(turn[:, 1, 0], turn[:, 0, 0])  # in (-pi/2, pi/2]
     angle = torch.where(seen < 0.5, torch.tensor(0.6), torch.tensor(-0.6))
     x2, T2, Rz = turned_about_z(x, T, angle)
@@ -508,3 +509,25 @@ def test_clean_estimate_is_the_step_of_the_denoising_vector(reference: Reference
         T0 = m.estimate(memory, Td, sd)
     assert torch.allclose(T0, apply_tangent(Td, step), atol=1e-9)
     assert not torch.allclose(T0, Td, atol=1e-3)  # the network did move the poses
+
+
+def test_canonical_frame_must_be_known() -> None:
+    with pytest.raises(InvalidInputError, match="valid: \\['axis', 'faces'\\]"):
+        replace(TINY, canonical_frame="box")
+
+
+def test_faces_frame_of_a_scene_is_that_of_its_last_stages_env_region() -> None:
+    """``scene_turn(x, "faces")`` reads the last real stage's o_env: a box there gives a frame on
+    its faces, and the axis frame of the same scene is another one."""
+    from tests.policy.test_pointcloud import box_faces, frame_angle, off_faces
+
+    x = random_inputs(1, 2048, seed=4)
+    last = int(x.stage_mask[0].sum()) - 1
+    region = x.env[0, last] & x.point_mask[0]
+    yaw = 0.35
+    box = box_faces(0.1, 0.1, yaw, n=int(region.sum()))[0]
+    points = x.points.clone()
+    points[0, region] = box
+    x = replace(x, points=points)
+    assert off_faces(frame_angle(scene_turn(x, "faces")[0]), yaw) < 1.5
+    assert not torch.allclose(scene_turn(x, "faces"), scene_turn(x, "axis"), atol=1e-3)

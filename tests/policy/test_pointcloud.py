@@ -134,3 +134,87 @@ def test_fourier_features_shape_and_values() -> None:
     assert math.isclose(float(f[0, 0, 6]), math.sin(math.pi * -0.5), abs_tol=1e-6)
     assert math.isclose(float(f[0, 0, 18]), math.cos(math.pi * 0.25), abs_tol=1e-6)
     assert torch.allclose(f[..., :18] ** 2 + f[..., 18:] ** 2, torch.ones(4, 5, 18), atol=1e-6)
+
+
+def box_faces(length: float, width: float, yaw: float, n: int = 1500, seed: int = 0) -> torch.Tensor:
+    """``(1, n, 3)``: points on the top and two side faces a camera above one corner sees of a
+    ``length x width x 0.08`` box turned by ``yaw`` [rad], each face sampled by its area."""
+    gen = torch.Generator().manual_seed(seed)
+    h = 0.08
+    areas = torch.tensor([length * width, length * h, width * h])
+    face = torch.multinomial(areas, n, replacement=True, generator=gen)
+    u, v = torch.rand(n, generator=gen) - 0.5, torch.rand(n, generator=gen)
+    top = torch.stack((u * length, (v - 0.5) * width, torch.full_like(u, h)), -1)
+    long_side = torch.stack((u * length, torch.full_like(u, width / 2), v * h), -1)
+    short_side = torch.stack((torch.full_like(u, length / 2), u * width, v * h), -1)
+    pts = torch.where((face == 0)[:, None], top, torch.where((face == 1)[:, None], long_side, short_side))
+    c, s = math.cos(yaw), math.sin(yaw)
+    turn = torch.tensor([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    return (pts @ turn.T)[None]
+
+
+def frame_angle(R: torch.Tensor) -> float:
+    """The turn about z of ``R (3, 3)`` [deg]."""
+    return math.degrees(math.atan2(float(R[1, 0]), float(R[0, 0])))
+
+
+def off_faces(angle: float, yaw: float) -> float:
+    """How far [deg] a frame at ``angle`` lies from the nearest face direction of a box at ``yaw`` [rad]."""
+    return abs((angle - math.degrees(yaw) + 45) % 90 - 45)
+
+
+def test_faces_frame_lines_up_with_a_box_whose_two_faces_look_alike() -> None:
+    """A square box seen from a corner: its two side faces' doubled angles cancel, so the
+    principal axis is whatever is left over; the faces frame lies on a face."""
+    for yaw in (-0.9, -0.2, 0.35, 1.1):
+        pts = box_faces(0.1, 0.1, yaw)
+        shapes = pointcloud.region_patch_shapes(pts, torch.ones(pts.shape[:2], dtype=torch.bool))
+        _, strength = pointcloud.faces_yaw(shapes[0])
+        assert float(strength) >= pointcloud.FACES_MIN_STRENGTH
+        assert off_faces(frame_angle(pointcloud.canonical_faces_yaw(shapes)[0]), yaw) < 1.5
+    # and the principal axis alone misses the faces of at least one of them by far
+    misses = []
+    for yaw in (-0.9, -0.2, 0.35, 1.1):
+        pts = box_faces(0.1, 0.1, yaw)
+        shapes = pointcloud.region_patch_shapes(pts, torch.ones(pts.shape[:2], dtype=torch.bool))
+        misses.append(off_faces(frame_angle(pointcloud.canonical_yaw(shapes.mean(1))[0]), yaw))
+    assert max(misses) > 10
+
+
+def test_faces_frame_of_a_long_box_keeps_the_long_axis() -> None:
+    """Of the four turns onto the faces, the one nearest the principal axis: x along the long side."""
+    yaw = 0.6
+    pts = box_faces(0.3, 0.06, yaw)
+    shapes = pointcloud.region_patch_shapes(pts, torch.ones(pts.shape[:2], dtype=torch.bool))
+    faces = frame_angle(pointcloud.canonical_faces_yaw(shapes)[0])
+    axis = frame_angle(pointcloud.canonical_yaw(shapes.mean(1))[0])
+    long_axis = math.degrees(yaw)
+    assert abs((faces - long_axis + 90) % 180 - 90) < 1.5  # along the long side, either way
+    assert abs((faces - axis + 90) % 180 - 90) < 5
+
+
+def test_faces_frame_of_a_round_region_is_the_principal_axis() -> None:
+    """An elliptic cylinder has no faces square to each other: the strength is low and the frame
+    is canonical_yaw's, exactly."""
+    gen = torch.Generator().manual_seed(1)
+    phi, z = torch.rand(1500, generator=gen) * 2 * math.pi, torch.rand(1500, generator=gen) * 0.1
+    pts = torch.stack((0.08 * torch.cos(phi), 0.05 * torch.sin(phi), z), -1)[None]
+    shapes = pointcloud.region_patch_shapes(pts, torch.ones(1, 1500, dtype=torch.bool))
+    _, strength = pointcloud.faces_yaw(shapes[0])
+    assert float(strength) < pointcloud.FACES_MIN_STRENGTH
+    assert torch.equal(pointcloud.canonical_faces_yaw(shapes), pointcloud.canonical_yaw(shapes.mean(1)))
+
+
+def test_faces_frame_turns_with_the_region() -> None:
+    """Turning the points by phi turns the faces frame by phi, up to the half turn an axis leaves
+    open; an empty region gives the identity."""
+    pts = box_faces(0.12, 0.1, 0.3)
+    valid = torch.ones(pts.shape[:2], dtype=torch.bool)
+    base = frame_angle(pointcloud.canonical_faces_yaw(pointcloud.region_patch_shapes(pts, valid))[0])
+    for phi in (0.25, 1.0, 2.2):
+        c, s = math.cos(phi), math.sin(phi)
+        turn = torch.tensor([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+        turned = frame_angle(pointcloud.canonical_faces_yaw(pointcloud.region_patch_shapes(pts @ turn.T, valid))[0])
+        assert abs((turned - base - math.degrees(phi) + 90) % 180 - 90) < 0.1
+    empty = pointcloud.region_patch_shapes(pts, torch.zeros_like(valid))
+    assert torch.allclose(pointcloud.canonical_faces_yaw(empty)[0], torch.eye(3))

@@ -16,6 +16,9 @@ TEXT_DIM = 384
 PATCH_ENCODERS = ("moments", "pointnet")
 """Valid ``PolicyConfig.patch_encoder`` values (:mod:`comok.policy.patches`)."""
 
+CANONICAL_FRAMES = ("axis", "faces")
+"""Valid ``PolicyConfig.canonical_frame`` values (:func:`comok.policy.model.scene_turn`)."""
+
 
 @dataclass(frozen=True)
 class PolicyConfig:
@@ -73,6 +76,13 @@ class PolicyConfig:
             network becomes exactly invariant to turning the scene (up to the half turn that an
             axis leaves open). A warm start may switch it on (:data:`EXTENSIONS`): a network
             trained with ``rotate_z`` augmentation has seen every turn of a scene already.
+        canonical_frame: Which frame ``canonical_yaw`` turns a scene into: ``"axis"``, the
+            principal horizontal axis (:func:`comok.policy.pointcloud.canonical_yaw`), or
+            ``"faces"``, that axis turned onto the region's faces where they stand square to
+            each other, as a box's or a clamp's do
+            (:func:`comok.policy.pointcloud.canonical_faces_yaw`), which lines a box's grasps
+            and a clamp's slot up with the frame's axes in scenes where the axis alone misses
+            them. A warm start may change it (:data:`EXTENSIONS`).
         pose_patch: Each pose token also reads the raw cloud points next to it: the
             ``patch_points`` points nearest to each of four anchors in the pose's frame (its
             origin, ``patch_offset`` along ``+y`` and ``-y``, where a gripper's pads are, and along
@@ -106,6 +116,7 @@ class PolicyConfig:
     relative_attention: bool = False
     region_shape: bool = False
     canonical_yaw: bool = False
+    canonical_frame: str = "axis"
     pose_patch: bool = False
     patch_encoder: str = "moments"
     patch_points: int = 8
@@ -147,6 +158,12 @@ class PolicyConfig:
             raise InvalidInputError(
                 "policy.patch_encoder", f"unknown encoder {self.patch_encoder!r}", f"valid: {list(PATCH_ENCODERS)}"
             )
+        if self.canonical_frame not in CANONICAL_FRAMES:
+            raise InvalidInputError(
+                "policy.canonical_frame",
+                f"unknown frame {self.canonical_frame!r}",
+                f"valid: {list(CANONICAL_FRAMES)}",
+            )
         if not 0 < self.s_min < 1:
             raise InvalidInputError("policy.s_min", f"must be in (0, 1), got {self.s_min!r}")
 
@@ -182,6 +199,7 @@ EXTENSIONS: tuple[str, ...] = (
     "relative_attention",
     "region_shape",
     "canonical_yaw",
+    "canonical_frame",
     "pose_patch",
     "patch_encoder",
     "patch_points",
@@ -191,5 +209,5 @@ EXTENSIONS: tuple[str, ...] = (
 without them still load (the new parameters keep their zero initialisation) and compute the same
 function (``pose_fourier``, ``relative_attention``, ``region_shape``, ``pose_patch`` with its encoder
 and sizes); the noise schedule's
-``rotation_power``; and ``canonical_yaw``, the frame the network sees a scene in. A fine-tune
+``rotation_power``; and ``canonical_yaw`` with ``canonical_frame``, the frame the network sees a scene in. A fine-tune
 retrains the network for the last two."""

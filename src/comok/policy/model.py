@@ -43,11 +43,12 @@ from comok.policy.pointcloud import (
     SHAPE_ENTRIES,
     Grouping,
     PointTokenizer,
+    canonical_faces_yaw,
     canonical_yaw,
     fourier_features,
     group_shapes,
     make_grouping,
-    region_axis_shape,
+    region_patch_shapes,
     region_shapes,
     shape_entries,
 )
@@ -140,13 +141,16 @@ def in_pose_frame(R: torch.Tensor, C: torch.Tensor) -> torch.Tensor:
     return R.transpose(-1, -2) @ C @ R
 
 
-def scene_turn(x: PolicyInputs) -> torch.Tensor:
+def scene_turn(x: PolicyInputs, frame: str = "axis") -> torch.Tensor:
     """``(B, 3, 3)``: the turn ``R_c`` about z from the frame the network sees a scene in to the
-    world's (``PolicyConfig.canonical_yaw``): :func:`canonical_yaw` of the last stage's o_env's
-    :func:`region_axis_shape` (the identity where that region is empty or isotropic in xy)."""
+    world's (``PolicyConfig.canonical_yaw``): of the last stage's o_env's
+    :func:`region_patch_shapes`, :func:`canonical_yaw` of their mean (``frame="axis"``) or
+    :func:`canonical_faces_yaw` (``"faces"``); the identity where that region is empty or
+    isotropic in xy."""
     last = (x.stage_mask.sum(1) - 1).clamp(min=0)
     rows = torch.arange(x.points.shape[0], device=x.points.device)
-    return canonical_yaw(region_axis_shape(x.points, x.env[rows, last] & x.point_mask))
+    shapes = region_patch_shapes(x.points, x.env[rows, last] & x.point_mask)
+    return canonical_faces_yaw(shapes) if frame == "faces" else canonical_yaw(shapes.mean(1))
 
 
 def pose_features(T: torch.Tensor) -> torch.Tensor:
@@ -261,7 +265,7 @@ class ComokPolicy(nn.Module):
         grouping = x.grouping or make_grouping(cfg, x.points, x.point_mask, x.regions)
         points, turn = x.points, None
         if cfg.canonical_yaw:  # the network sees p_c = R_c^T p; groups are unchanged (distances are)
-            turn = scene_turn(x)
+            turn = scene_turn(x, cfg.canonical_frame)
             points = points @ turn
         point_tok, point_mask = self.tokenizer(points, grouping)
         kind = torch.tensor([0, 1], device=x.points.device)

@@ -255,7 +255,7 @@ def region_shapes(cfg: PolicyConfig, shapes: torch.Tensor, token_mask: torch.Ten
 
 
 AXIS_PATCHES, AXIS_NEIGHBOURS = 128, 16
-"""Patches of :func:`region_axis_shape`: more and smaller than the token groups (16 of 24
+"""Patches of :func:`region_patch_shapes`: more and smaller than the token groups (16 of 24
 points per region). On 60 training and 30 held-out cable scenes the principal axis of the
 clamp's mean patch shape lies 2.6 and 2.4 deg (median) from the slot's axis, 93% and 100% within
 10 deg, against 5.0 and 4.9 deg, 70% and 77%, from the clamp's 16 token groups (a short
@@ -263,15 +263,15 @@ script)."""
 
 
 @torch.no_grad()
-def region_axis_shape(points: torch.Tensor, region: torch.Tensor) -> torch.Tensor:
-    """``(B, 3, 3)``: the mean shape (:func:`group_shapes`) of :data:`AXIS_PATCHES` patches of
-    :data:`AXIS_NEIGHBOURS` points spread over the ``region (B, P)`` points of ``points (B, P,
-    3)``; ``I / 3`` for an empty region."""
+def region_patch_shapes(points: torch.Tensor, region: torch.Tensor) -> torch.Tensor:
+    """``(B, AXIS_PATCHES, 3, 3)``: the shapes (:func:`group_shapes`) of :data:`AXIS_PATCHES`
+    patches of :data:`AXIS_NEIGHBOURS` points spread over the ``region (B, P)`` points of ``points
+    (B, P, 3)``; ``I / 3`` each for an empty region."""
     _, sub_points, sub_valid = valid_first(points, region, 1)
     idx, nb, nb_mask = patches(sub_points, sub_valid, AXIS_PATCHES, AXIS_NEIGHBOURS)  # empty region: no neighbours
     grouping = Grouping(idx, nb, nb_mask, nb_mask.any(-1))
     # FPS repeats points in a region smaller than AXIS_PATCHES: repeated patches weigh the same
-    return group_shapes(sub_points, grouping).mean(1)
+    return group_shapes(sub_points, grouping)
 
 
 def canonical_yaw(shape: torch.Tensor) -> torch.Tensor:
@@ -282,6 +282,60 @@ def canonical_yaw(shape: torch.Tensor) -> torch.Tensor:
     The axis angle is half the angle of the xy block's deviatoric part ``(xx - yy, 2 xy)``, taken
     in (-90, 90] deg: an axis names no direction, so a scene turned by a half turn gets the same
     frame, and the network sees it turned by that half turn."""
-    a = 0.5 * torch.atan2(2 * shape[..., 0, 1], shape[..., 0, 0] - shape[..., 1, 1])  # atan2(0, 0) = 0
-    z = torch.tensor([0.0, 0.0, 1.0], dtype=shape.dtype, device=shape.device)
-    return so3_exp(a[..., None] * z)
+    return yaw_turn(axis_angle(shape))
+
+
+def axis_angle(shape: torch.Tensor) -> torch.Tensor:
+    """``(..., 3, 3) -> (...)``: :func:`canonical_yaw`'s angle [rad], in (-pi/2, pi/2]."""
+    return 0.5 * torch.atan2(2 * shape[..., 0, 1], shape[..., 0, 0] - shape[..., 1, 1])  # atan2(0, 0) = 0
+
+
+def yaw_turn(angle: torch.Tensor) -> torch.Tensor:
+    """``(...) -> (..., 3, 3)``: the turns about z by ``angle`` [rad]."""
+    z = torch.tensor([0.0, 0.0, 1.0], dtype=angle.dtype, device=angle.device)
+    return so3_exp(angle[..., None] * z)
+
+
+FACES_MIN_STRENGTH = 0.6
+"""The least :func:`faces_yaw` strength at which ``canonical_frame = "faces"`` takes the frame
+from a region's faces. On the training scenes of ``runs/data6`` (a short script): a grasped
+box's 0.52 - 0.90 (52 of 53 at 0.6 or more), a cable clamp's 0.66 - 0.86 (all 60), a mug rack's
+0.26 - 0.68 (14 of 60), and at most 0.51 for the regions of pouring, placement and the other
+grasped objects (60, 60 and 147 scenes), whose frames stay those of :func:`canonical_yaw`."""
+
+
+def faces_yaw(shapes: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(..., G, 3, 3) -> (angle (...), strength (...))``: the turn about z [rad], in (-pi/4,
+    pi/4], that lines x up with the vertical faces of patches ``shapes`` that stand square to
+    each other, and how strongly they do, in [0, 1].
+
+    A patch on a vertical face has an xy block of rank one along the face, angle ``psi``; its
+    deviatoric part ``(xx - yy, 2 xy) = m (cos 2 psi, sin 2 psi)``. A box's faces lie at ``theta``
+    and ``theta + 90 deg``, so their doubled angles point opposite ways and cancel in the mean
+    where the camera sees two faces alike, which leaves :func:`canonical_yaw`'s axis to the
+    leftovers (up to 45 deg off the faces in one training box scene in five); their quadrupled
+    angles agree. ``m (cos 4 psi, sin 4 psi) = ((dx^2 - dy^2) / m, 2 dx dy / m)`` averaged over
+    the patches gives ``4 theta``, and its length over the mean ``m`` is the strength: 1 for
+    faces exactly square to each other, about 0 for a round or irregular region."""
+    dx, dy = shapes[..., 0, 0] - shapes[..., 1, 1], 2 * shapes[..., 0, 1]
+    m = torch.hypot(dx, dy)
+    safe = m.clamp(min=1e-12)
+    c4, s4 = ((dx**2 - dy**2) / safe).mean(-1), (2 * dx * dy / safe).mean(-1)
+    strength = torch.hypot(c4, s4) / m.mean(-1).clamp(min=1e-12)
+    return 0.25 * torch.atan2(s4, c4), strength
+
+
+def canonical_faces_yaw(shapes: torch.Tensor) -> torch.Tensor:
+    """``(..., G, 3, 3) -> (..., 3, 3)``: :func:`canonical_yaw` of the patches' mean shape, turned
+    onto the region's faces where they stand square to each other (:func:`faces_yaw` strength
+    at least :data:`FACES_MIN_STRENGTH`): of the four turns that line x up with a face, the one
+    nearest the principal axis. Turning the region turns the principal axis and the faces alike,
+    so the frame turns with it (up to the half turn an axis leaves open). A box's grasps then lie
+    along the frame's axes, its closing axis within 0.4 deg of one (median, 53 training box scenes
+    of ``runs/data6``; 2.7 deg with the principal axis alone, and more than 10 deg off in 20% of
+    scenes against none), and so does a clamp's slot (0.5 deg median over 60 training cable
+    scenes against 2.5 deg, none against four more than 10 deg off)."""
+    axis = axis_angle(shapes.mean(-3))
+    quarter, strength = faces_yaw(shapes)
+    on_faces = quarter + torch.round((axis - quarter) / (math.pi / 2)) * (math.pi / 2)
+    return yaw_turn(torch.where(strength >= FACES_MIN_STRENGTH, on_faces, axis))
