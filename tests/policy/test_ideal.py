@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
+import pytest
 import torch
 
 from comok.geometry.so3 import so3_exp
@@ -83,3 +85,22 @@ def test_the_posterior_mean_has_the_lowest_error() -> None:
     single = torch.stack([ideal_vectors(T_s, labels[c : c + 1], real, level, SCHEDULE) for c in range(len(labels))], 1)
     assert best < mse(single[torch.arange(len(T_s)), nearest])
     assert best < mse(torch.zeros_like(target))
+
+
+def test_label_tokens_check_the_drawn_chain_against_the_sample(tmp_path: Path) -> None:
+    """The drawn chain's tokens are the sample's targets; a chain index that names another chain
+    of the record (the record's chains out of the label arrays' order) is a clear error."""
+    from comok.data.loader import ComokDataset, LoaderConfig
+    from comok.errors import InvalidInputError
+    from comok.policy.ideal import label_tokens
+    from tests.policy.synthetic import make_dataset
+
+    dataset = ComokDataset(make_dataset(tmp_path / "data", num=2), LoaderConfig(splits=("train",), augment=None))
+    item, record = dataset[0], dataset.record(0)
+    assert len(record.chains) > 1
+    tokens = label_tokens(record, item, 3, 3)
+    assert tokens.shape[1:] == (12, 4, 4)
+    other = dict(item)
+    other["chain_index"] = (int(item["chain_index"]) + 1) % len(record.chains)
+    with pytest.raises(InvalidInputError, match="not chain"):
+        label_tokens(record, other, 3, 3)

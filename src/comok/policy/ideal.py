@@ -44,6 +44,7 @@ from comok.action import GRIPPER, ActionChain
 from comok.data import schema as keys
 from comok.data.loader import normalize_poses
 from comok.data.schema import SampleRecord
+from comok.errors import InvalidInputError
 from comok.policy.diffusion import NoiseSchedule, normalise, tangent_between
 
 
@@ -51,8 +52,11 @@ def label_tokens(record: SampleRecord, item: Mapping[str, Any], s_max: int, k_ma
     """The pose tokens ``(C, L, 4, 4)`` (normalised like the sample ``item``, padded slots
     identity) of every label chain of ``record`` shaped like the chain the loader drew for
     ``item``: the same number of stages, the same frames per stage and the same gripper stages
-    (what the network sees of a chain). The drawn chain is among them."""
-    drawn = record.chains[int(item[keys.CHAIN_INDEX])]
+    (what the network sees of a chain). The drawn chain is among them: the loader counts its
+    ``chain_index`` in the record's label arrays, and the record's chains must come in that
+    order, which is checked (the drawn chain's tokens against the item's targets)."""
+    index = int(item[keys.CHAIN_INDEX])
+    drawn = record.chains[index]
 
     def seen(chain: ActionChain) -> list[tuple[int, bool]]:  # frames and gripper, stage by stage
         return [(len(st.T_action_seq), st.manipulated == GRIPPER) for st in chain.stages]
@@ -65,6 +69,23 @@ def label_tokens(record: SampleRecord, item: Mapping[str, Any], s_max: int, k_ma
             base = s * (1 + k_max)
             poses = np.concatenate((st.T_affordance[None], st.T_action_seq), axis=0)
             tokens[c, base : base + len(poses)] = normalize_poses(T_aug @ poses, centre, float(scale))
+    mine = tokens[next(c for c, chain in enumerate(alike) if chain is drawn)]
+    aff, seq = np.asarray(item[keys.T_AFFORDANCE]), np.asarray(item[keys.T_ACTION_SEQ])
+    same = all(
+        np.allclose(mine[s * (1 + k_max)], aff[s], atol=1e-4)
+        and np.allclose(
+            mine[s * (1 + k_max) + 1 : s * (1 + k_max) + 1 + len(st.T_action_seq)],
+            seq[s, : len(st.T_action_seq)],
+            atol=1e-4,
+        )
+        for s, st in enumerate(drawn.stages)
+    )
+    if not same:
+        raise InvalidInputError(
+            "chain_index",
+            f"the sample's target is not chain {index} of its record (of {len(record.chains)})",
+            "the record's chains and its label arrays are out of order: regenerate the shard",
+        )
     return torch.from_numpy(tokens).float()
 
 
