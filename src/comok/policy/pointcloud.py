@@ -334,7 +334,7 @@ def canonical_faces_yaw(shapes: torch.Tensor) -> torch.Tensor:
     along the frame's axes, its closing axis within 0.4 deg of one (median, 53 training box scenes
     of ``runs/data6``; 2.7 deg with the principal axis alone, and more than 10 deg off in 20% of
     scenes against none), and so does a clamp's slot (0.5 deg median over 60 training cable
-    scenes against 2.5 deg, none against four more than 10 deg off)."""
+    scenes against 2.6 deg, none against four more than 10 deg off)."""
     axis = axis_angle(shapes.mean(-3))
     quarter, strength = faces_yaw(shapes)
     on_faces = quarter + torch.round((axis - quarter) / (math.pi / 2)) * (math.pi / 2)
