@@ -14,9 +14,10 @@ slot's two ends:
   15 deg (random: 1/6).
 
 Per scene, also ``canonical_axis_deg``: the yaw [deg] of the frame the network sees the scene in
-with ``PolicyConfig.canonical_yaw`` (``comok.policy.model.scene_turn``: the principal horizontal axis of
-the clamp's mean patch shape, whatever the model's own setting) to the nearer slot direction, and
-``canonical_within_10``, the share within 10 deg.
+with ``PolicyConfig.canonical_yaw`` (``comok.policy.model.scene_turn`` in the model's
+``canonical_frame``: the principal horizontal axis of the clamp's mean patch shape, or that axis
+turned onto the clamp's faces; whether or not the model has ``canonical_yaw`` on) to the nearer
+slot direction, and ``canonical_within_10``, the share within 10 deg.
 
 A candidate set with ``ring_mm`` near ``end_mm``, small ``facing_deg`` and a random ``yaw_deg``
 lies on a ring around the slot, each frame pointing at its centre from a random side

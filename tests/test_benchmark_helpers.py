@@ -52,6 +52,17 @@ def test_yaw_to_axis_treats_the_true_frames_as_axes() -> None:
     assert np.allclose(yaw_to_axis(frames, truth), [0.0, 15.0, 0.0, 80.0, 90.0])
 
 
+def test_off_axes_is_the_angle_to_the_nearest_of_a_frames_four_axes() -> None:
+    off_axes_deg = load("scene_frame").off_axes_deg
+    turn = frame(0.0, 0.0, math.radians(10.0))[:3, :3]
+    for deg, want in ((10.0, 0.0), (100.0, 0.0), (-80.0, 0.0), (40.0, 30.0), (60.0, 40.0), (200.0, 10.0)):
+        d = np.array([[math.cos(math.radians(deg)), math.sin(math.radians(deg)), 0.3]])  # the tilt does not count
+        assert math.isclose(off_axes_deg(d, turn), want, abs_tol=1e-9)
+    # the median over the labels
+    ds = np.array([[math.cos(math.radians(a)), math.sin(math.radians(a)), 0.0] for a in (10.0, 12.0, 55.0)])
+    assert math.isclose(off_axes_deg(ds, turn), 2.0, abs_tol=1e-9)
+
+
 def test_execution_summary_counts_searches_and_regrasps() -> None:
     bench = load("bench_execution")
     timings = dict.fromkeys(("perception", "sampling", "ik", "planning", "execution"), 1.0)

@@ -147,10 +147,16 @@ def scene_turn(x: PolicyInputs, frame: str = "axis") -> torch.Tensor:
     :func:`region_patch_shapes`, :func:`canonical_yaw` of their mean (``frame="axis"``) or
     :func:`canonical_faces_yaw` (``"faces"``); the identity where that region is empty or
     isotropic in xy."""
+    shapes = scene_region_shapes(x)
+    return canonical_faces_yaw(shapes) if frame == "faces" else canonical_yaw(shapes.mean(1))
+
+
+def scene_region_shapes(x: PolicyInputs) -> torch.Tensor:
+    """``(B, AXIS_PATCHES, 3, 3)``: :func:`region_patch_shapes` of each scene's last stage's
+    o_env, the region :func:`scene_turn` reads."""
     last = (x.stage_mask.sum(1) - 1).clamp(min=0)
     rows = torch.arange(x.points.shape[0], device=x.points.device)
-    shapes = region_patch_shapes(x.points, x.env[rows, last] & x.point_mask)
-    return canonical_faces_yaw(shapes) if frame == "faces" else canonical_yaw(shapes.mean(1))
+    return region_patch_shapes(x.points, x.env[rows, last] & x.point_mask)
 
 
 def pose_features(T: torch.Tensor) -> torch.Tensor:

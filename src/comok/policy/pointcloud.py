@@ -298,10 +298,10 @@ def yaw_turn(angle: torch.Tensor) -> torch.Tensor:
 
 FACES_MIN_STRENGTH = 0.6
 """The least :func:`faces_yaw` strength at which ``canonical_frame = "faces"`` takes the frame
-from a region's faces. On the training scenes of ``runs/data6`` (a short script): a grasped
-box's 0.52 - 0.90 (52 of 53 at 0.6 or more), a cable clamp's 0.66 - 0.86 (all 60), a mug rack's
-0.26 - 0.68 (14 of 60), and at most 0.51 for the regions of pouring, placement and the other
-grasped objects (60, 60 and 147 scenes), whose frames stay those of :func:`canonical_yaw`."""
+from a region's faces. On the training scenes of ``runs/data6`` (``benchmarks/scene_frame.py``):
+a grasped box's 0.52 - 0.90 (52 of 53 at 0.6 or more), a cable clamp's 0.66 - 0.86 (all 60), a
+mug rack's 0.26 - 0.68 (15 of 60), and at most 0.51 for the regions of pouring, placement and the
+other grasped objects (60, 60 and 147 scenes), whose frames stay those of :func:`canonical_yaw`."""
 
 
 def faces_yaw(shapes: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -332,9 +332,9 @@ def canonical_faces_yaw(shapes: torch.Tensor) -> torch.Tensor:
     nearest the principal axis. Turning the region turns the principal axis and the faces alike,
     so the frame turns with it (up to the half turn an axis leaves open). A box's grasps then lie
     along the frame's axes, its closing axis within 0.4 deg of one (median, 53 training box scenes
-    of ``runs/data6``; 2.7 deg with the principal axis alone, and more than 10 deg off in 20% of
-    scenes against none), and so does a clamp's slot (0.5 deg median over 60 training cable
-    scenes against 2.6 deg, none against four more than 10 deg off)."""
+    of ``runs/data6``, ``benchmarks/scene_frame.py``; 2.7 deg with the principal axis alone, and
+    more than 10 deg off in 21% of scenes against 2%), and so does a clamp's slot (0.5 deg median
+    over 60 training cable scenes against 2.6 deg, none against four more than 10 deg off)."""
     axis = axis_angle(shapes.mean(-3))
     quarter, strength = faces_yaw(shapes)
     on_faces = quarter + torch.round((axis - quarter) / (math.pi / 2)) * (math.pi / 2)
