@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
+import math
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -119,3 +120,30 @@ def make_dataset(out: Path, num: int = 8, num_points: int = 128) -> Path:
         progress=False,
     )
     return out
+
+
+def box_faces(length: float, width: float, yaw: float, n: int = 1500, seed: int = 0) -> torch.Tensor:
+    """``(1, n, 3)``: points on the top and two side faces a camera above one corner sees of a
+    ``length x width x 0.08`` box turned by ``yaw`` [rad], each face sampled by its area."""
+    gen = torch.Generator().manual_seed(seed)
+    h = 0.08
+    areas = torch.tensor([length * width, length * h, width * h])
+    face = torch.multinomial(areas, n, replacement=True, generator=gen)
+    u, v = torch.rand(n, generator=gen) - 0.5, torch.rand(n, generator=gen)
+    top = torch.stack((u * length, (v - 0.5) * width, torch.full_like(u, h)), -1)
+    long_side = torch.stack((u * length, torch.full_like(u, width / 2), v * h), -1)
+    short_side = torch.stack((torch.full_like(u, length / 2), u * width, v * h), -1)
+    pts = torch.where((face == 0)[:, None], top, torch.where((face == 1)[:, None], long_side, short_side))
+    c, s = math.cos(yaw), math.sin(yaw)
+    turn = torch.tensor([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    return (pts @ turn.T)[None]
+
+
+def frame_angle(R: torch.Tensor) -> float:
+    """The turn about z of ``R (3, 3)`` [deg]."""
+    return math.degrees(math.atan2(float(R[1, 0]), float(R[0, 0])))
+
+
+def off_faces(angle: float, yaw: float) -> float:
+    """How far [deg] a frame at ``angle`` lies from the nearest face direction of a box at ``yaw`` [rad]."""
+    return abs((angle - math.degrees(yaw) + 45) % 90 - 45)

@@ -21,7 +21,16 @@ from comok.policy.model import (
     scene_turn,
     unpack_poses,
 )
-from tests.policy.synthetic import PADDED_SLOTS, REAL_SLOTS, TINY, random_inputs, randomise_output_layer
+from tests.policy.synthetic import (
+    PADDED_SLOTS,
+    REAL_SLOTS,
+    TINY,
+    box_faces,
+    frame_angle,
+    off_faces,
+    random_inputs,
+    randomise_output_layer,
+)
 
 B, N = 2, 3
 L = TINY.num_pose_tokens
@@ -519,8 +528,6 @@ def test_canonical_frame_must_be_known() -> None:
 def test_faces_frame_of_a_scene_is_that_of_its_last_stages_env_region() -> None:
     """``scene_turn(x, "faces")`` reads the last real stage's o_env: a box there gives a frame on
     its faces, and the axis frame of the same scene is another one."""
-    from tests.policy.test_pointcloud import box_faces, frame_angle, off_faces
-
     x = random_inputs(1, 2048, seed=4)
     last = int(x.stage_mask[0].sum()) - 1
     region = x.env[0, last] & x.point_mask[0]
