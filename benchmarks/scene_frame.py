@@ -52,37 +52,36 @@ def measure(data: list[str], split: str, scenes: int, obj: str) -> dict[str, Any
     from comok.data.loader import collate
     from comok.policy.checkpoint import load_default_policy
     from comok.policy.evaluate import eval_dataset, task_indices
-    from comok.policy.model import scene_region_shapes, scene_turn
+    from comok.policy.model import region_turn, scene_region_shapes
     from comok.policy.objective import inputs_from_batch
     from comok.policy.pointcloud import FACES_MIN_STRENGTH, faces_yaw
 
     policy = load_default_policy()  # for the stage layout and the text embeddings only
     dataset, _ = eval_dataset(policy, data, split)
-    out: dict[str, Any] = {"alignment": {}, "strength": {}}
-    kinds = {f"grasp {obj}": ("grasp", [obj], 1), "cable_insertion": ("cable_insertion", None, 0)}
-    for kind, (task, objects, column) in kinds.items():
-        off: dict[str, list[float]] = {f: [] for f in FRAMES}
-        for i in tqdm(task_indices(dataset, task, scenes, objects), desc=kind, leave=False):
-            x = inputs_from_batch(collate([dataset[i]]), policy.texts)
-            chains = dataset.record(i).chains
-            directions = np.stack([c.stages[-1].T_action_seq[-1][:3, column] for c in chains])
-            for f in FRAMES:
-                off[f].append(off_axes_deg(directions, scene_turn(x, f)[0].double().numpy()))
-        out["alignment"][kind] = {
-            f: {"scenes": len(v), "median_deg": float(np.median(v)), "over_10_deg": float(np.mean(np.asarray(v) > 10))}
-            for f, v in off.items()
-        }
     picked: dict[str, list[int]] = {}  # the first scenes of each task, of each grasped object
     for task in ("grasp", "stable_placement", "cable_insertion", "mug_on_rack", "pour"):
         for i in task_indices(dataset, task, len(dataset)):
             name = f"grasp {dataset.scene_object(i)}" if task == "grasp" else task
             if len(picked.setdefault(name, [])) < scenes:
                 picked[name].append(i)
+    column = {f"grasp {obj}": 1, "cable_insertion": 0}  # the label axis that should lie along the frame's
+    off: dict[str, dict[str, list[float]]] = {kind: {f: [] for f in FRAMES} for kind in column}
     by_kind: dict[str, list[float]] = {}
     for name, indices in picked.items():
-        for i in tqdm(indices, desc=f"{name} strength", leave=False):
-            x = inputs_from_batch(collate([dataset[i]]), policy.texts)
-            by_kind.setdefault(name, []).append(float(faces_yaw(scene_region_shapes(x)[0].double())[1]))
+        for i in tqdm(indices, desc=name, leave=False):
+            shapes = scene_region_shapes(inputs_from_batch(collate([dataset[i]]), policy.texts))  # once per scene
+            by_kind.setdefault(name, []).append(float(faces_yaw(shapes[0].double())[1]))
+            if name in column:
+                chains = dataset.record(i).chains
+                directions = np.stack([c.stages[-1].T_action_seq[-1][:3, column[name]] for c in chains])
+                for f in FRAMES:
+                    off[name][f].append(off_axes_deg(directions, region_turn(shapes, f)[0].double().numpy()))
+    out: dict[str, Any] = {"alignment": {}, "strength": {}}
+    for kind, per_frame in off.items():
+        out["alignment"][kind] = {
+            f: {"scenes": len(v), "median_deg": float(np.median(v)), "over_10_deg": float(np.mean(np.asarray(v) > 10))}
+            for f, v in per_frame.items()
+        }
     out["strength"] = {
         k: {
             "scenes": len(v),

@@ -147,7 +147,11 @@ def scene_turn(x: PolicyInputs, frame: str = "axis") -> torch.Tensor:
     :func:`region_patch_shapes`, :func:`canonical_yaw` of their mean (``frame="axis"``) or
     :func:`canonical_faces_yaw` (``"faces"``); the identity where that region is empty or
     isotropic in xy."""
-    shapes = scene_region_shapes(x)
+    return region_turn(scene_region_shapes(x), frame)
+
+
+def region_turn(shapes: torch.Tensor, frame: str) -> torch.Tensor:
+    """``(B, G, 3, 3) -> (B, 3, 3)``: :func:`scene_turn` from a region's patch shapes."""
     return canonical_faces_yaw(shapes) if frame == "faces" else canonical_yaw(shapes.mean(1))
 
 
