@@ -402,6 +402,26 @@ def test_region_shape_starts_as_the_model_without_it_and_reads_the_region(refere
     assert_padding_invisible(shaped, x, T, s)
 
 
+def test_pose_body_starts_as_the_model_without_it_and_steps_in_the_pose_frame(reference: Reference) -> None:
+    """``pose_body`` adds only the zero-start head of the pose-frame step: a warm start computes
+    the same function; once trained, the head's translation turns with each pose."""
+    from comok.policy.trainer import load_extended
+
+    m, x, T, s, v = reference
+    bodied = ComokPolicy(replace(TINY, pose_body=True)).eval()
+    load_extended(bodied, m)
+    assert torch.allclose(run(bodied, x, T, s), v, atol=1e-5)
+    assert bodied.out_body is not None
+    with torch.no_grad():  # only the head's translation bias: the step is R_s u for a fixed u
+        bodied.out_body.bias[:3] = torch.tensor([0.3, -0.2, 0.1])
+    moved = run(bodied, x, T, s)
+    expected = v[..., :3] + (T[..., :3, :3] @ bodied.out_body.bias[:3, None].detach())[..., 0]
+    real = pose_valid(TINY, x.stage_mask, x.frame_mask, x.is_gripper)[:, None].expand(B, N, L)
+    assert torch.allclose(moved[..., :3][real], expected[real], atol=1e-4)
+    assert torch.allclose(moved[..., 3:], v[..., 3:], atol=1e-5)
+    assert_padding_invisible(bodied, x, T, s)
+
+
 def test_region_features_turn_with_the_pose_and_not_with_the_scene() -> None:
     """Turning scene and poses together about the vertical leaves each pose's view of its
     regions' shapes unchanged; turning the poses alone does not."""
@@ -495,8 +515,13 @@ def test_canonical_yaw_makes_the_model_invariant_to_turning_the_scene(reference:
 
 @pytest.mark.parametrize(
     "options",
-    [{}, {"canonical_yaw": True}, {"canonical_yaw": True, "region_shape": True, "pose_patch": True}],
-    ids=["plain", "canonical", "canonical-body-patch"],
+    [
+        {},
+        {"canonical_yaw": True},
+        {"canonical_yaw": True, "region_shape": True, "pose_patch": True},
+        {"canonical_yaw": True, "canonical_frame": "faces", "pose_patch": True, "pose_body": True},
+    ],
+    ids=["plain", "canonical", "canonical-region-patch", "faces-patch-body"],
 )
 def test_clean_estimate_is_the_step_of_the_denoising_vector(reference: Reference, options: dict[str, bool]) -> None:
     """What the sampler steps from, ``estimate``, is ``T (+) sigma v`` of ``denoise`` without the

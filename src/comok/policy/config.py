@@ -93,6 +93,14 @@ class PolicyConfig:
             point, the share in reach, their mean and second moment; cheap) or ``"pointnet"``.
         patch_points: Points per anchor of ``pose_patch``.
         patch_offset: Anchor spacing and reach of ``pose_patch`` [normalised units].
+        pose_body: The network's output also gets a step in each noisy pose's own frame, the
+            ``body`` term of :func:`comok.policy.model.clean_estimate` (a translation ``R_s u`` and
+            a turn about the pose's own axes), beside the world-frame one. What ``pose_patch``
+            reads is in that frame ("the rim wall lies 2 cm along my closing axis"), and so is
+            the step it implies; the world-frame output needs it multiplied by the pose's
+            rotation first, which a rim grasp's place on its ring, coupled to its turn, asks
+            for at every turn. On with ``relative_attention`` and ``region_shape`` anyway. Zero
+            start (:data:`EXTENSIONS`).
     """
 
     width: int = 128
@@ -121,6 +129,7 @@ class PolicyConfig:
     patch_encoder: str = "moments"
     patch_points: int = 8
     patch_offset: float = 0.07
+    pose_body: bool = False
 
     def __post_init__(self) -> None:
         positive = (
@@ -204,10 +213,11 @@ EXTENSIONS: tuple[str, ...] = (
     "patch_encoder",
     "patch_points",
     "patch_offset",
+    "pose_body",
 )
 """What a warm start may change: options whose parameters start at zero, so that weights trained
 without them still load (the new parameters keep their zero initialisation) and compute the same
 function (``pose_fourier``, ``relative_attention``, ``region_shape``, ``pose_patch`` with its encoder
-and sizes); the noise schedule's
+and sizes, ``pose_body``); the noise schedule's
 ``rotation_power``; and ``canonical_yaw`` with ``canonical_frame``, the frame the network sees a scene in. A fine-tune
 retrains the network for the last two."""

@@ -192,7 +192,7 @@ def clean_estimate(
     infer) does not train: on a memorisation task the rotation loss stays near 0.8 where this
     parameterisation reaches 0.1. Zero outputs give the zero vector (``R0_hat = R_s``).
 
-    ``body = (u, w)`` ``(..., 6)`` (with ``relative_attention`` or ``region_shape``) adds a
+    ``body = (u, w)`` ``(..., 6)`` (with ``pose_body``, ``relative_attention`` or ``region_shape``) adds a
     correction in the noisy pose's own frame: the translation vector gains ``R_s u`` and the
     estimate turns on the right, ``R0_hat exp(c_out w)``. What those options read is in that
     frame ("the slot runs 30 deg to my left"), and so is the step it implies; the world-frame
@@ -261,7 +261,7 @@ class ComokPolicy(nn.Module):
         nn.init.zeros_(self.out.weight)  # start as the zero denoiser
         nn.init.zeros_(self.out.bias)
         self.out_body: nn.Linear | None = None
-        if cfg.relative_attention or cfg.region_shape:  # the pose-frame correction of clean_estimate, zero start
+        if cfg.pose_body or cfg.relative_attention or cfg.region_shape:  # clean_estimate's pose-frame step, zero start
             self.out_body = nn.Linear(W, 6)
             nn.init.zeros_(self.out_body.weight)
             nn.init.zeros_(self.out_body.bias)
