@@ -219,7 +219,7 @@ def test_configs_in_the_repository_load(name: str) -> None:
         "finetune_patch_objects.json",
         "finetune_more_data.json",
         "finetune_faces.json",
-        "finetune_body.json",
+        "finetune_moved.json",
     )
     patched = ("finetune_patch.json", "finetune_patch_pointnet.json", *grasp)
     canonical = ("finetune_canonical.json", "finetune_grasp.json", *patched)
@@ -230,9 +230,9 @@ def test_configs_in_the_repository_load(name: str) -> None:
     assert cfg.policy.canonical_yaw == (name in canonical)
     assert cfg.policy.pose_patch == (name in patched)
     assert cfg.policy.patch_encoder == ("pointnet" if name == "finetune_patch_pointnet.json" else "moments")
-    faces = ("finetune_faces.json", "finetune_body.json")
+    faces = ("finetune_faces.json", "finetune_moved.json")
     assert cfg.policy.canonical_frame == ("faces" if name in faces else "axis")
-    assert cfg.policy.pose_body == (name == "finetune_body.json")
+    assert cfg.policy.pose_body == cfg.policy.moved_object == (name == "finetune_moved.json")
 
 
 def test_denoising_report_of_a_run(

@@ -101,6 +101,13 @@ class PolicyConfig:
             rotation first, which a rim grasp's place on its ring, coupled to its turn, asks
             for at every turn. On with ``relative_attention`` and ``region_shape`` anyway. Zero
             start (:data:`EXTENSIONS`).
+        moved_object: Each action frame of a held-object stage also reads what lies around its
+            object as that frame moves it (``T_k inv(T_affordance)`` applied to the object's
+            token centres): the nearest point of the rest of the cloud to each, within
+            ``moved_radius`` (:mod:`comok.policy.moved`). A placement into an obstacle or into
+            the table shows there, and nowhere near the place frame. Zero start
+            (:data:`EXTENSIONS`).
+        moved_radius: Reach of ``moved_object``'s nearest-point look-up [normalised units].
     """
 
     width: int = 128
@@ -130,6 +137,8 @@ class PolicyConfig:
     patch_points: int = 8
     patch_offset: float = 0.07
     pose_body: bool = False
+    moved_object: bool = False
+    moved_radius: float = 0.07
 
     def __post_init__(self) -> None:
         positive = (
@@ -161,8 +170,10 @@ class PolicyConfig:
             )
         if not (isinstance(self.rotation_power, int | float) and 0 < self.rotation_power <= 1):
             raise InvalidInputError("policy.rotation_power", f"must be in (0, 1], got {self.rotation_power!r}")
-        if not (math.isfinite(self.patch_offset) and self.patch_offset > 0):
-            raise InvalidInputError("policy.patch_offset", f"must be > 0, got {self.patch_offset!r}")
+        for key in ("patch_offset", "moved_radius"):
+            value = getattr(self, key)
+            if not (isinstance(value, int | float) and math.isfinite(value) and value > 0):
+                raise InvalidInputError(f"policy.{key}", f"must be > 0 [normalised units], got {value!r}")
         if self.patch_encoder not in PATCH_ENCODERS:
             raise InvalidInputError(
                 "policy.patch_encoder", f"unknown encoder {self.patch_encoder!r}", f"valid: {list(PATCH_ENCODERS)}"
@@ -214,10 +225,12 @@ EXTENSIONS: tuple[str, ...] = (
     "patch_points",
     "patch_offset",
     "pose_body",
+    "moved_object",
+    "moved_radius",
 )
 """What a warm start may change: options whose parameters start at zero, so that weights trained
 without them still load (the new parameters keep their zero initialisation) and compute the same
 function (``pose_fourier``, ``relative_attention``, ``region_shape``, ``pose_patch`` with its encoder
-and sizes, ``pose_body``); the noise schedule's
+and sizes, ``pose_body``, ``moved_object`` with its reach); the noise schedule's
 ``rotation_power``; and ``canonical_yaw`` with ``canonical_frame``, the frame the network sees a scene in. A fine-tune
 retrains the network for the last two."""

@@ -38,6 +38,7 @@ from comok.geometry.so3 import rot6d_to_rotmat, rotmat_to_rot6d, so3_exp, so3_lo
 from comok.policy.config import PolicyConfig
 from comok.policy.diffusion import NoiseSchedule
 from comok.policy.layers import DecoderLayer, EncoderLayer
+from comok.policy.moved import MovedObjectEncoder, MovedObjects, moved_objects
 from comok.policy.patches import CloudIndex, PosePatchEncoder
 from comok.policy.pointcloud import (
     SHAPE_ENTRIES,
@@ -113,6 +114,8 @@ class SceneMemory:
     slot_regions: torch.Tensor | None = None  # (B, L, 2, 3, 3): each slot's stage's regions' mean group shape
     canonical: torch.Tensor | None = None  # (B, 3, 3): the turn R_c from the scene's frame to the world (canonical_yaw)
     cloud: CloudIndex | None = None  # the points in the frame the network sees them in, indexed (pose_patch)
+    moved: MovedObjects | None = None  # each stage's object anchors and the cloud without it (moved_object)
+    slots: torch.Tensor | None = None  # (L',) the layout slots the poses stand for; None: all L
 
 
 def pose_valid(
@@ -252,6 +255,9 @@ class ComokPolicy(nn.Module):
         self.patch: PosePatchEncoder | None = None
         if cfg.pose_patch:  # see PolicyConfig.pose_patch; zero start keeps warm starts exact
             self.patch = PosePatchEncoder(W, cfg.patch_points, cfg.patch_offset, cfg.patch_encoder)
+        self.moved: MovedObjectEncoder | None = None
+        if cfg.moved_object:  # see PolicyConfig.moved_object; zero start keeps warm starts exact
+            self.moved = MovedObjectEncoder(W, cfg.s_max, cfg.k_max, cfg.moved_radius)
         self.level_in = nn.Sequential(nn.Linear(2 * cfg.fourier_bands, W), nn.GELU(), nn.Linear(W, W))
         relative_dim = 2 * 3 * cfg.fourier_bands + len(SHAPE_ENTRIES) if cfg.relative_attention else 0
         self.decoder = nn.ModuleList(
@@ -313,6 +319,14 @@ class ComokPolicy(nn.Module):
         memory = SceneMemory(tokens, kv, cross, context, valid, slot_regions=regions, canonical=turn)
         if cfg.pose_patch:
             memory = replace(memory, cloud=CloudIndex(points, x.point_mask))
+        if cfg.moved_object:  # each stage's o_manipulated tokens: after the whole cloud's, region 2 s
+            g = cfg.groups_per_region
+            first = cfg.groups_all + 2 * g * torch.arange(cfg.s_max, device=points.device)
+            tok = (first[:, None] + torch.arange(g, device=points.device)).flatten()  # (S g,)
+            held = x.stage_mask & ~x.is_gripper
+            held_tok = grouping.centre[:, tok].reshape(B, cfg.s_max, g)
+            found = grouping.token_mask[:, tok].reshape(B, cfg.s_max, g)
+            memory = replace(memory, moved=moved_objects(points, x.point_mask, x.manipulated, held, held_tok, found))
         if cfg.relative_attention:
             centres = torch.gather(points, 1, grouping.centre[..., None].expand(-1, -1, 3))
             memory = replace(memory, point_centres=centres, point_shapes=shapes)
@@ -417,6 +431,10 @@ class ComokPolicy(nn.Module):
         if self.patch is not None:
             assert memory.cloud is not None
             h = h + self.patch(memory.cloud, T)
+        if self.moved is not None:
+            assert memory.moved is not None
+            slots = memory.slots if memory.slots is not None else torch.arange(T.shape[2], device=T.device)
+            h = h + self.moved(memory.moved, T, slots)
         cross = memory.cross_allowed
         if cross.shape[1] > 1:  # per-slot stage masks: repeat for every chain
             cross = cross.repeat(1, N, 1)

@@ -85,6 +85,7 @@ def real_slots(memory: SceneMemory) -> tuple[torch.Tensor, SceneMemory]:
         pose_context=memory.pose_context[:, slots],
         pose_valid=memory.pose_valid[:, slots],
         slot_regions=regions,
+        slots=slots,
     )
     return slots, compact
 
