@@ -96,7 +96,7 @@ def test_placement_valid_ratio_by_the_three_criteria(tmp_path: Path) -> None:
     chains pass, perturbed ones fail, and the report shows the ratio in its own column."""
     from types import SimpleNamespace
 
-    from comok.policy.evaluate import placement_criteria_met, write_report
+    from comok.policy.evaluate import placement_criteria_met, placement_failures, write_report
     from comok.worlds.tasks import stable_placement
 
     scene = stable_placement.sample(7)
@@ -114,6 +114,13 @@ def test_placement_valid_ratio_by_the_three_criteria(tmp_path: Path) -> None:
     cells = dict(zip(header.split("|"), row.split("|"), strict=True))
     assert cells[" valid, three criteria "].strip() == "50%" and cells[" valid ratio "].strip() == "33%"
     assert cells[" three criteria, refined "].strip() == "75%" and cells[" valid, refined "].strip() == "67%"
+    # where they fail, by object: the perturbed chains fail one criterion each
+    failed = placement_failures(record, [stable_placement.perturb(c, rng) for c in truth])  # type: ignore[arg-type]
+    assert len(failed) == len(truth) and None not in failed and set(failed) <= set(stable_placement.CRITERIA_FAILURES)
+    entry["criteria_by_object"] = {"bottle": {"met": 3, "obstacle": 1}}
+    write_report(tmp_path, report, {})
+    text = (tmp_path / "actions.md").read_text()
+    assert "| bottle | 4 | 75% | 0% | 0% | 0% | 0% | 0% | 25% |" in text
 
 
 def test_valid_ratios_by_object_get_their_own_table(tmp_path: Path) -> None:

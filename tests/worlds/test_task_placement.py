@@ -66,16 +66,23 @@ def test_three_criteria_judge_placements_without_physics(scene_and_truth: Truth)
     for chain in chains[:20]:
         result = stable_placement.placement_criteria(scene, chain, scratch)
         assert result.success, result.reason
+        assert stable_placement.criterion_failed(result) is None
         assert result.figures["height_m"] < 1e-9 and result.figures["tilt_deg"] < 1e-3
-        assert not stable_placement.placement_criteria(scene, stable_placement.perturb(chain, rng)).success
+        wrong = stable_placement.placement_criteria(scene, stable_placement.perturb(chain, rng))
+        assert not wrong.success
+        # a box perturbed is moved off the table, the others tilted over and raised
+        expected = {"off the table"} if scene.info["object"] == "box" else {"tilt", "height"}
+        assert stable_placement.criterion_failed(wrong) in expected
     np.testing.assert_array_equal(scene.world.pose(scene.info["object"]), T_before)  # the scene is not disturbed
     grasp, place = chains[0].stages
     lifted = Stage.held(place.task, place.manipulated, place.T_affordance, translation(0, 0, 0.02) @ place.T_action_seq)
     result = stable_placement.placement_criteria(scene, ActionChain((grasp, lifted)))
     assert not result.success and "does not stand" in result.reason
+    assert stable_placement.criterion_failed(result) == "height"
     stay = Stage.held(place.task, place.manipulated, place.T_affordance, place.T_affordance[None])
     result = stable_placement.placement_criteria(scene, ActionChain((grasp, stay)))
     assert not result.success and "not placed" in result.reason
+    assert stable_placement.criterion_failed(result) == "not placed"
     # onto an obstacle's spot, the object's lowest primitive on the obstacle's centre (a tripod's leg,
     # not the gap between its legs): the placement point on the table, the object inside the obstacle
     ox, oy, _ = scene.info["obstacle_discs"][0]
@@ -85,6 +92,7 @@ def test_three_criteria_judge_placements_without_physics(scene_and_truth: Truth)
     onto = Stage.held(place.task, place.manipulated, place.T_affordance, T_place[None])
     result = stable_placement.placement_criteria(scene, ActionChain((grasp, onto)))
     assert not result.success and "penetrates an obstacle" in result.reason
+    assert stable_placement.criterion_failed(result) == "obstacle"
 
 
 def test_leaving_the_object_where_it_stands_is_no_placement() -> None:

@@ -154,12 +154,18 @@ def observed_cloud(record: SampleRecord) -> PointCloud:
 def placement_criteria_met(record: SampleRecord, chains: Sequence[ActionChain]) -> list[bool]:
     """Per candidate: whether its placement meets the paper's three criteria in the record's scene
     (:func:`comok.worlds.tasks.stable_placement.placement_criteria`, no physics)."""
+    return [failed is None for failed in placement_failures(record, chains)]
+
+
+def placement_failures(record: SampleRecord, chains: Sequence[ActionChain]) -> list[str | None]:
+    """Per candidate: the first of the three criteria its placement fails in the record's scene
+    (:func:`comok.worlds.tasks.stable_placement.criterion_failed`), None where it meets them."""
     from comok.worlds.tasks import sample_scene
-    from comok.worlds.tasks.stable_placement import placement_criteria
+    from comok.worlds.tasks.stable_placement import criterion_failed, placement_criteria
 
     scene = sample_scene(record.task, record.seed, record.split)
     scratch = scene.world.scratch()
-    return [bool(placement_criteria(scene, c, scratch)) for c in chains]
+    return [criterion_failed(placement_criteria(scene, c, scratch)) for c in chains]
 
 
 def execute(record: SampleRecord, chain: ActionChain) -> bool:
@@ -241,6 +247,7 @@ def evaluate_task(
     n = dict.fromkeys(("top", "executed", "top_gc", "criteria", "criteria_refined", "judged"), 0)
     dense = ("scenes", "checked", "valid", "refined", "valid_gc")
     by_object: dict[str, dict[str, int]] = {}  # object -> its scenes' dense counts (the task's: their sums)
+    criteria_failures: dict[str, dict[str, int]] = {}  # object -> its placements' counts by failed criterion
     for k, i in enumerate(tqdm(indices, desc=f"eval {task}", disable=not progress)):
         record = dataset.record(i)
         batch = collate([dataset[i]])
@@ -257,8 +264,12 @@ def evaluate_task(
         refined = refine_candidates(chains, cloud, record.stage_env) if cfg.refine else chains
         outcome: dict[int, bool] = {}  # id(chain) -> valid, so a chain in several orders runs once
         if task == PLACEMENT:
-            ok = placement_criteria_met(record, chains)
+            failed = placement_failures(record, chains)
+            ok = [f is None for f in failed]
             n["criteria"], n["judged"] = n["criteria"] + sum(ok), n["judged"] + len(ok)
+            counts = criteria_failures.setdefault(dataset.scene_object(i), {})
+            for f in failed:
+                counts[f or "met"] = counts.get(f or "met", 0) + 1
             n["criteria_refined"] += sum(placement_criteria_met(record, refined)) if cfg.refine else 0
         ordered = order_candidates(refined, cloud, record.stage_env).chains if cfg.grasp_check else []
         if task in DENSE:
@@ -293,6 +304,7 @@ def evaluate_task(
         if cfg.refine:
             result["valid_ratio_criteria_refined"] = n["criteria_refined"] / n["judged"]
         result["judged"] = n["judged"]
+        result["criteria_by_object"] = dict(sorted(criteria_failures.items()))
     if n["executed"]:
         result["top1_success"] = n["top"] / n["executed"]
         if cfg.grasp_check:
@@ -340,9 +352,6 @@ def write_report(out: Path, report: dict[str, Any], plots: dict[str, Any]) -> No
     def fmt(x: Any, spec: str = ".1f") -> str:
         return "-" if x is None or (isinstance(x, float) and math.isnan(x)) else format(x, spec)
 
-    def pct(x: float | None) -> str:
-        return "-" if x is None else f"{100 * x:.0f}%"
-
     for task, r in report["tasks"].items():
         t, rot = r.get("t_mm", {}), r.get("r_deg", {})
         rt, rr = r.get("realised_t_mm", {}), r.get("realised_r_deg", {})
@@ -387,12 +396,38 @@ def write_report(out: Path, report: dict[str, Any], plots: dict[str, Any]) -> No
             for task, name, c in objects
         ]
         lines.append("")
+    lines += criteria_table(report)
     lines += ["![errors](errors.png)", ""]
     atomic_write_text(out / "actions.md", "\n".join(lines))
     atomic_write_text(out / "actions.json", json.dumps(report, indent=1, sort_keys=True) + "\n")
     plot_errors(out / "errors.png", report)
     for task, (record, chains) in plots.items():
         plot_candidates(out / f"candidates_{task}.png", record, chains)
+
+
+def pct(x: float | None) -> str:
+    return "-" if x is None else f"{100 * x:.0f}%"
+
+
+def criteria_table(report: dict[str, Any]) -> list[str]:
+    """Markdown lines: where a placement's candidates fail the three criteria, by the moved object
+    (the first criterion each fails, :data:`comok.worlds.tasks.stable_placement.CRITERIA_FAILURES`)."""
+    from comok.worlds.tasks.stable_placement import CRITERIA_FAILURES
+
+    by_object = report["tasks"].get(PLACEMENT, {}).get("criteria_by_object")
+    if not by_object:
+        return []
+    lines = [
+        "Placement candidates by the first of the three criteria they fail (every candidate, no physics):",
+        "",
+        "| object | candidates | met | " + " | ".join(CRITERIA_FAILURES) + " |",
+        "|---|---|---|" + "---|" * len(CRITERIA_FAILURES),
+    ]
+    for name, counts in by_object.items():
+        total = sum(counts.values())
+        cells = [pct(counts.get(key, 0) / total) for key in ("met", *CRITERIA_FAILURES)]
+        lines.append(f"| {name} | {total} | " + " | ".join(cells) + " |")
+    return [*lines, ""]
 
 
 def plot_errors(path: Path, report: dict[str, Any]) -> None:

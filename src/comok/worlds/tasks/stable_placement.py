@@ -298,8 +298,8 @@ def check_success(scene: TaskScene, executor: FloatingExecutor | None = None) ->
 
 def _pose_judged(scene: TaskScene, T_w_obj: Pose) -> CheckResult:
     """Whether the object at ``T_w_obj`` has been placed and stands, with the figures: the best
-    stable frame's index ``face``, its height [m] and tilt [deg], the move [m] and turn [deg] from the
-    scene pose."""
+    stable frame's index ``face``, its height [m] and tilt [deg], whether it lies over the table top
+    (``over_table``, 1 or 0), the move [m] and turn [deg] from the scene pose."""
     info = scene.info
     T_w_rest = T_w_obj @ scene.world.objects[info["object"]].frame("stable").reshape(-1, 4, 4)
     over = np.all(np.abs(T_w_rest[:, :2, 3] - TABLE_CENTER) <= TABLE_HALF[:2], axis=1)  # over the table top
@@ -315,6 +315,7 @@ def _pose_judged(scene: TaskScene, T_w_obj: Pose) -> CheckResult:
         "tilt_deg": float(tilts[best]),
         "moved_m": moved,
         "turned_deg": turned,
+        "over_table": float(over[best]),
     }
     if moved < MOVED and turned < MOVED_DEG:
         return CheckResult(False, f"object not placed: it moved only {moved * 1000:.0f} mm", figures)
@@ -346,8 +347,31 @@ def placement_criteria(scene: TaskScene, chain: ActionChain, scratch: World | No
     check = scratch or scene.world.scratch()
     check.set_pose(obj, T_w_obj)
     if check.penetrating(obj, scene.info["obstacles"], tol=0.0):
-        return CheckResult(False, "the placed object penetrates an obstacle", stands.figures)
+        return CheckResult(False, "the placed object penetrates an obstacle", {**stands.figures, "penetrates": 1.0})
     return CheckResult(True, "the placement meets the three criteria", stands.figures)
+
+
+CRITERIA_FAILURES = ("wrong object", "not placed", "off the table", "tilt", "height", "obstacle")
+"""What :func:`placement_criteria` can find wrong, in the order it looks (:func:`criterion_failed`)."""
+
+
+def criterion_failed(result: CheckResult) -> str | None:
+    """The first of :data:`CRITERIA_FAILURES` that a :func:`placement_criteria` result failed, from
+    its figures; None when it met all three."""
+    if result.success:
+        return None
+    f = result.figures
+    if not f:
+        return "wrong object"
+    if f["moved_m"] < MOVED and f["turned_deg"] < MOVED_DEG:
+        return "not placed"
+    if not f["over_table"]:
+        return "off the table"
+    if f["tilt_deg"] > TILT_TOL_DEG:
+        return "tilt"
+    if f["height_m"] > HEIGHT_TOL:
+        return "height"
+    return "obstacle"
 
 
 def _standing(scene: TaskScene) -> CheckResult:
