@@ -18,8 +18,19 @@ def test_shipped_model_loads_and_samples() -> None:
     texts = set(policy.texts.table)
     for needed in ("hang the mug on the rack", "pour water into the container", "insert the cable into the clamp"):
         assert needed in texts
-    assert {line.split("|")[1].strip() for line in (DEFAULT_MODEL / "actions.md").read_text().splitlines()
-            if line.startswith("| ") and "task" not in line} <= set(TASK_NAMES)  # fmt: skip
+    # every table of the report whose first column is the task names known tasks only
+    first_cells: list[str] = []
+    header: str | None = None
+    for line in (DEFAULT_MODEL / "actions.md").read_text().splitlines():
+        if not line.startswith("|"):
+            header = None  # a table ends at the first line that is not one of its rows
+            continue
+        cell = line.split("|")[1].strip()
+        if header is None:
+            header = cell
+        elif header == "task" and not cell.startswith("---"):
+            first_cells.append(cell)
+    assert first_cells and set(first_cells) <= set(TASK_NAMES)
     x = random_inputs(1, points=1024)
     x.task_text = policy.texts.embed(["hang the mug on the rack"])
     x.stage_text[:] = policy.texts.embed_nested([["grasp the mug", "hang the mug on the rack"]], policy.model.cfg.s_max)
