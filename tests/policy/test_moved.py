@@ -138,5 +138,5 @@ def test_moved_object_on_the_sampler_slots_matches_the_whole_layout() -> None:
 def test_moved_radius_is_validated() -> None:
     with pytest.raises(InvalidInputError, match="moved_radius"):
         PolicyConfig(moved_object=True, moved_radius=0.0)
-    enc = MovedObjectEncoder(8, 3, 3, 0.1)
+    enc = MovedObjectEncoder(8, 3, 0.1)
     assert float(enc.out.weight.detach().abs().sum()) == 0.0  # zero start

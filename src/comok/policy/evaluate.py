@@ -268,8 +268,8 @@ def evaluate_task(
             ok = [f is None for f in failed]
             n["criteria"], n["judged"] = n["criteria"] + sum(ok), n["judged"] + len(ok)
             counts = criteria_failures.setdefault(dataset.scene_object(i), {})
-            for f in failed:
-                counts[f or "met"] = counts.get(f or "met", 0) + 1
+            for key in (f or "met" for f in failed):
+                counts[key] = counts.get(key, 0) + 1
             n["criteria_refined"] += sum(placement_criteria_met(record, refined)) if cfg.refine else 0
         ordered = order_candidates(refined, cloud, record.stage_env).chains if cfg.grasp_check else []
         if task in DENSE:

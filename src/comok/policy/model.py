@@ -257,7 +257,7 @@ class ComokPolicy(nn.Module):
             self.patch = PosePatchEncoder(W, cfg.patch_points, cfg.patch_offset, cfg.patch_encoder)
         self.moved: MovedObjectEncoder | None = None
         if cfg.moved_object:  # see PolicyConfig.moved_object; zero start keeps warm starts exact
-            self.moved = MovedObjectEncoder(W, cfg.s_max, cfg.k_max, cfg.moved_radius)
+            self.moved = MovedObjectEncoder(W, cfg.k_max, cfg.moved_radius)
         self.level_in = nn.Sequential(nn.Linear(2 * cfg.fourier_bands, W), nn.GELU(), nn.Linear(W, W))
         relative_dim = 2 * 3 * cfg.fourier_bands + len(SHAPE_ENTRIES) if cfg.relative_attention else 0
         self.decoder = nn.ModuleList(

@@ -75,8 +75,8 @@ def moved_objects(
     anchor_mask = centre_mask & held[..., None]
     clouds: list[CloudIndex | None] = []
     for s in range(S):
-        rows = anchor_mask[:, s].any(-1)
-        clouds.append(CloudIndex(points, point_mask & ~manipulated[:, s]) if bool(rows.any()) else None)
+        moves = bool(anchor_mask[:, s].any())
+        clouds.append(CloudIndex(points, point_mask & ~manipulated[:, s]) if moves else None)
     return MovedObjects(anchors, anchor_mask, clouds)
 
 
@@ -105,9 +105,9 @@ class MovedObjectEncoder(nn.Module):
     """Each held-object action frame's moved anchors -> one ``(B, N, L, W)`` term of its token
     (module docstring); zero for every other slot."""
 
-    def __init__(self, width: int, s_max: int, k_max: int, radius: float) -> None:
+    def __init__(self, width: int, k_max: int, radius: float) -> None:
         super().__init__()
-        self.s_max, self.k_max, self.radius = s_max, k_max, radius
+        self.k_max, self.radius = k_max, radius
         self.anchor_net = nn.Sequential(nn.Linear(FEATURES, HIDDEN), nn.GELU(), nn.Linear(HIDDEN, HIDDEN), nn.GELU())
         self.out = nn.Linear(2 * HIDDEN, width)
         nn.init.zeros_(self.out.weight)  # zero start: a warm start computes the same function

@@ -317,15 +317,30 @@ def _pose_judged(scene: TaskScene, T_w_obj: Pose) -> CheckResult:
         "turned_deg": turned,
         "over_table": float(over[best]),
     }
-    if moved < MOVED and turned < MOVED_DEG:
+    failed = _stand_failure(figures)
+    if failed == "not placed":
         return CheckResult(False, f"object not placed: it moved only {moved * 1000:.0f} mm", figures)
-    if not over[best]:
+    if failed == "off the table":
         return CheckResult(False, "object does not stand: placement point off the table", figures)
-    if heights[best] > HEIGHT_TOL or tilts[best] > TILT_TOL_DEG:
+    if failed is not None:  # tilt or height
         return CheckResult(
             False, f"object does not stand: placement point {heights[best]:.3f} m, tilt {tilts[best]:.0f} deg", figures
         )
     return CheckResult(True, f"object stands on face {best} (tilt {tilts[best]:.1f} deg)", figures)
+
+
+def _stand_failure(f: dict[str, float]) -> str | None:
+    """The first of the standing criteria that :func:`_pose_judged`'s figures fail (one of
+    :data:`CRITERIA_FAILURES` but the first and the last), None when the object stands placed."""
+    if f["moved_m"] < MOVED and f["turned_deg"] < MOVED_DEG:
+        return "not placed"
+    if not f["over_table"]:
+        return "off the table"
+    if f["tilt_deg"] > TILT_TOL_DEG:
+        return "tilt"
+    if f["height_m"] > HEIGHT_TOL:
+        return "height"
+    return None
 
 
 def placement_criteria(scene: TaskScene, chain: ActionChain, scratch: World | None = None) -> CheckResult:
@@ -347,7 +362,7 @@ def placement_criteria(scene: TaskScene, chain: ActionChain, scratch: World | No
     check = scratch or scene.world.scratch()
     check.set_pose(obj, T_w_obj)
     if check.penetrating(obj, scene.info["obstacles"], tol=0.0):
-        return CheckResult(False, "the placed object penetrates an obstacle", {**stands.figures, "penetrates": 1.0})
+        return CheckResult(False, "the placed object penetrates an obstacle", stands.figures)
     return CheckResult(True, "the placement meets the three criteria", stands.figures)
 
 
@@ -360,18 +375,9 @@ def criterion_failed(result: CheckResult) -> str | None:
     its figures; None when it met all three."""
     if result.success:
         return None
-    f = result.figures
-    if not f:
+    if not result.figures:  # judged before any pose: the last stage moves another object
         return "wrong object"
-    if f["moved_m"] < MOVED and f["turned_deg"] < MOVED_DEG:
-        return "not placed"
-    if not f["over_table"]:
-        return "off the table"
-    if f["tilt_deg"] > TILT_TOL_DEG:
-        return "tilt"
-    if f["height_m"] > HEIGHT_TOL:
-        return "height"
-    return "obstacle"
+    return _stand_failure(result.figures) or "obstacle"
 
 
 def _standing(scene: TaskScene) -> CheckResult:
