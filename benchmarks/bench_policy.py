@@ -97,9 +97,10 @@ def main() -> None:
     if model_dir is not None:
         from comok.policy.checkpoint import load_policy
 
-        model = load_policy(model_dir).model
+        policy = load_policy(model_dir)
+        model, ranker = policy.model, policy.ranker
     else:
-        model = ComokPolicy(PolicyConfig())
+        model, ranker = ComokPolicy(PolicyConfig()), None
     cfg = model.cfg
     P = 4096
 
@@ -129,12 +130,15 @@ def main() -> None:
     model.eval()
     one = synthetic_inputs(1, P, cfg, gen)
     sampling = []
-    # every step count with the default ranking, and the default step count ranked by the last step
-    runs = [(steps, SamplerConfig.ranking) for steps in args.steps] + [(SamplerConfig.steps, "last_step")]
+    # every step count ranked by renoise, and the default step count ranked by the last step and,
+    # when the model has a ranking head, by the head (as a scene of the head's first task)
+    runs = [(steps, "renoise") for steps in args.steps] + [(SamplerConfig.steps, "last_step")]
+    runs += [(SamplerConfig.steps, "learned")] if ranker is not None else []
+    tasks = [ranker.tasks[0]] if ranker is not None else None
     for steps, ranking in runs:
         sampler = SamplerConfig(num_candidates=args.candidates, steps=steps, ranking=ranking)
-        lat = sorted(timed_ms(lambda c=sampler: sample_candidates(model, one, c, gen), args.repeats))
-        extra = 1 if ranking == "renoise" and sampler.rank_levels else 0  # the ranking's own call
+        lat = sorted(timed_ms(lambda c=sampler: sample_candidates(model, one, c, gen, ranker, tasks), args.repeats))
+        extra = 1 if ranking == "learned" or (ranking == "renoise" and sampler.rank_levels) else 0  # the ranking's call
         sampling.append(
             {
                 "candidates": args.candidates,

@@ -100,7 +100,7 @@ def test_bad_inputs_give_clear_errors(tmp_path: Path, capsys: pytest.CaptureFixt
         main(["predict", "--cloud", str(good), "--task", "hang the mug on the rack", "--out", out, "--ranking", "best"])
         == 2
     )
-    assert "choose one of renoise, last_step" in capsys.readouterr().err
+    assert "choose one of auto, learned, renoise, last_step" in capsys.readouterr().err
     assert not (tmp_path / "o.json").exists()
 
 

@@ -7,10 +7,10 @@ import sys
 from collections.abc import Sequence
 
 from comok import __version__
-from comok.cli import data, demo, grounding, predict, run, scene, train, validate
+from comok.cli import data, demo, grounding, predict, ranker, run, scene, train, validate
 from comok.errors import ComokError
 
-SUBCOMMANDS = (scene, data, train, grounding, predict, run, validate, demo)
+SUBCOMMANDS = (scene, data, train, ranker, grounding, predict, run, validate, demo)
 
 
 def build_parser() -> argparse.ArgumentParser:

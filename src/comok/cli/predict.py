@@ -15,6 +15,8 @@ import time
 from pathlib import Path
 from typing import Any
 
+from comok.cli.ranker import RANKING_HELP
+
 
 def register(sub: Any) -> None:
     p = sub.add_parser("predict", help="predict candidate chains for a point cloud and a task sentence")
@@ -26,7 +28,10 @@ def register(sub: Any) -> None:
     p.add_argument("--grounding", metavar="DIR", help="region-grounding model (default: the shipped one)")
     p.add_argument("--candidates", type=int, default=32)
     p.add_argument("--steps", type=int, default=8, help="sampler steps (default 8)")
-    p.add_argument("--ranking", help="ranking score: renoise (default) or last_step (faster)")
+    p.add_argument(
+        "--ranking",
+        help=RANKING_HELP,
+    )
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--no-refine", action="store_true", help="write the policy's candidates unrefined by the cloud")
     p.add_argument("--no-grasp-check", action="store_true", help="keep the policy's order (no point-cloud grasp check)")

@@ -8,6 +8,8 @@ import json
 from pathlib import Path
 from typing import Any
 
+from comok.cli.ranker import RANKING_HELP
+
 
 def register(sub: Any) -> None:
     p = sub.add_parser("run", help="run one episode end to end in a simulated world with the arm")
@@ -19,7 +21,10 @@ def register(sub: Any) -> None:
     p.add_argument("--model", metavar="DIR", help="model or run folder (default: the shipped model)")
     p.add_argument("--candidates", type=int, default=32)
     p.add_argument("--steps", type=int, default=8, help="sampler steps (default 8)")
-    p.add_argument("--ranking", help="ranking score: renoise (default) or last_step (faster)")
+    p.add_argument(
+        "--ranking",
+        help=RANKING_HELP,
+    )
     p.add_argument("--closed-loop", action="store_true",
                    help="look again at a held object before its stage, re-target the stage")  # fmt: skip
     p.add_argument("--no-search", action="store_true",

@@ -8,6 +8,7 @@ import json
 from pathlib import Path
 from typing import Any
 
+from comok.cli.ranker import RANKING_HELP
 from comok.errors import InvalidInputError
 from comok.tasks import TASK_NAMES
 
@@ -43,7 +44,10 @@ def register(sub: Any) -> None:
     a.add_argument(
         "--eta", type=float, help="sampler: share of fresh noise per step, 0 .. 1 (default: the sampler's, 1)"
     )
-    a.add_argument("--ranking", help="sampler: the ranking score, renoise (default) or last_step")
+    a.add_argument(
+        "--ranking",
+        help=RANKING_HELP,
+    )
     a.add_argument("--seed", type=int, default=0)
     a.add_argument("--no-execute", action="store_true", help="do not execute top candidates of sparse tasks")
     a.add_argument(

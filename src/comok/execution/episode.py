@@ -94,7 +94,7 @@ class EpisodeConfig:
     candidates: int = 32
     steps: int = 8
     eta: float = 1.0
-    ranking: str = "renoise"
+    ranking: str = "auto"
     max_tries: int = 16
     enough: int = 3
     grasp_check: bool = True

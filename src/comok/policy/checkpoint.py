@@ -31,6 +31,7 @@ from comok.errors import ComokError
 from comok.fileio import atomic_write_bytes, atomic_write_text
 from comok.policy.config import PolicyConfig
 from comok.policy.model import ComokPolicy
+from comok.policy.ranker import Ranker, load_ranker
 from comok.policy.text import TextCache
 
 FORMAT = "comok.policy/1"
@@ -55,6 +56,7 @@ class LoadedPolicy:
     texts: TextCache
     config: dict[str, Any]
     path: Path
+    ranker: Ranker | None = None  # the folder's ranking head (comok.policy.ranker), if it has one
 
 
 def state_dict_bytes(module: torch.nn.Module) -> bytes:
@@ -143,7 +145,7 @@ def load_policy(folder: str | os.PathLike[str]) -> LoadedPolicy:
         texts = TextCache.load(path / TEXTS)
     except (SafetensorError, OSError, ComokError) as exc:
         raise CheckpointError(f"{path / TEXTS}: unreadable ({exc})") from exc
-    return LoadedPolicy(model, texts, config, path)
+    return LoadedPolicy(model, texts, config, path, load_ranker(path, model))
 
 
 DEFAULT_MODEL = Path(__file__).parent / "default"

@@ -225,10 +225,18 @@ def evaluate_actions(
         "seed": cfg.seed,
         "config": cfg.__dict__,
         "commit": git_commit(),
+        "ranking_head": ranking_head(policy, cfg.ranking),
         "tasks": results,
     }
     write_report(Path(out), report, plots)
     return report
+
+
+def ranking_head(policy: LoadedPolicy, ranking: str) -> list[str]:
+    """The tasks whose candidates the policy's ranking head orders under ``ranking``."""
+    if policy.ranker is None or ranking not in ("auto", "learned"):
+        return []
+    return list(policy.ranker.tasks)
 
 
 def evaluate_task(
@@ -340,7 +348,8 @@ def write_report(out: Path, report: dict[str, Any], plots: dict[str, Any]) -> No
         "# Generated action distribution (held-out instances)",
         "",
         f"checkpoint `{report['checkpoint']}` (step {report['step']}), split {report['split']}, "
-        f"seed {report['seed']}, commit `{report['commit'][:10]}`, config `{json.dumps(report['config'])}`",
+        f"seed {report['seed']}, commit `{report['commit'][:10]}`, config `{json.dumps(report['config'])}`; "
+        f"ranked by the ranking head: {', '.join(report.get('ranking_head', [])) or 'none'}",
         "",
         "| task | scenes | t err median [mm] | t mean | t p90 | rot err median [deg] | rot mean | rot p90 "
         "| realised t median [mm] | realised rot median [deg] | keypoint t median [mm] | keypoint rot median [deg] "
@@ -373,7 +382,8 @@ def write_report(out: Path, report: dict[str, Any], plots: dict[str, Any]) -> No
         "T_affordance against the true ones. Three criteria (placement, every candidate, no physics): the",
         "object moved by the candidate's object motion stands on a stable frame within 1 cm of the table",
         "and 15 deg of upright, penetrating no obstacle. Valid ratio: executed candidates passing the task's physics",
-        "check, the first in the policy's rank order, as the network gives them; refined: the same candidates",
+        "check, the first in the policy's rank order (its ranking head's, for the tasks named above), as the",
+        "network gives them; refined: the same candidates",
         "refined on the observed cloud (grasps moved to the nearest clear grasp, placements levelled, set on",
         "the table and moved off obstacles); checked order: the first in the order `comok predict` writes",
         "them (refined, then grasp clearance on the cloud, held objects moved through their o_env behind,",

@@ -417,6 +417,15 @@ class ComokPolicy(nn.Module):
     def outputs(self, memory: SceneMemory, T: torch.Tensor, s: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """The network on poses ``T`` seen in the scene's frame: :func:`clean_estimate`'s
         normalised translation step ``(B, N, L, 3)`` and clean rotations ``(B, N, L, 3, 3)``."""
+        h = self.pose_states(memory, T, s)
+        raw = self.out(h)
+        body = None if self.out_body is None else self.out_body(h)
+        sigma_r = self.schedule.sigmas(s)[1]
+        return clean_estimate(T, sigma_r, raw[..., :3], raw[..., 3:], self.cfg.rotation_sigma_data, body)
+
+    def pose_states(self, memory: SceneMemory, T: torch.Tensor, s: torch.Tensor) -> torch.Tensor:
+        """The pose tokens' last states ``(B, N, L, width)`` (normalised) for poses ``T`` seen in
+        the scene's frame at levels ``s (B, N)``: what the output heads read."""
         N = T.shape[1]
         level = torch.log(s) / math.log(self.cfg.s_min)  # 1 at s_min, 0 at s = 1
         h = (
@@ -442,8 +451,5 @@ class ComokPolicy(nn.Module):
         rel = None if memory.point_centres is None else self.relative_features(memory, T)
         for layer, kv in zip(self.decoder, memory.kv, strict=True):
             h = layer(h, self_allowed, kv, cross, rel)
-        h = self.out_norm(h)
-        raw = self.out(h)
-        body = None if self.out_body is None else self.out_body(h)
-        sigma_r = self.schedule.sigmas(s)[1]
-        return clean_estimate(T, sigma_r, raw[..., :3], raw[..., 3:], self.cfg.rotation_sigma_data, body)
+        states: torch.Tensor = self.out_norm(h)
+        return states

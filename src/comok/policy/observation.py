@@ -125,6 +125,7 @@ def batch_from_cloud(
         keys.CENTRE: torch.from_numpy(centre.astype(np.float32))[None],
         keys.SCALE: torch.tensor([scale], dtype=torch.float32),
         keys.T_AUG: torch.eye(4)[None],
+        keys.TASK: [plan.task],
         keys.TASK_TEXT: [plan.task_text],
         keys.STAGE_TEXTS: [texts],
         INSTANCES_FOUND: found,

@@ -77,8 +77,31 @@ def predict_batch(
 ) -> list[list[ActionChain]]:
     """Candidate chains for every scene of a loader batch (``manipulated[b]``: the names of each
     stage's o_manipulated, ``"gripper"`` for gripper stages), best first."""
+    T, scores = sample_batch(policy, batch, sampler, generator)
+    return chains_of_batch(policy, batch, manipulated, T, scores)
+
+
+def sample_batch(
+    policy: LoadedPolicy,
+    batch: Mapping[str, Any],
+    sampler: SamplerConfig | None = None,
+    generator: torch.Generator | None = None,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The sampler on a loader batch: pose tokens ``(B, N, L, 4, 4)`` (normalised units) and
+    ranking scores ``(B, N)``, ranked by the policy's ranking head where the sampler's ranking asks
+    for it (:mod:`comok.policy.ranker`) and the head knows the scene's task."""
     inputs = inputs_from_batch(batch, policy.texts)
-    T, scores = sample_candidates(policy.model, inputs, sampler, generator)
+    return sample_candidates(policy.model, inputs, sampler, generator, policy.ranker, list(batch[keys.TASK]))
+
+
+def chains_of_batch(
+    policy: LoadedPolicy,
+    batch: Mapping[str, Any],
+    manipulated: Sequence[Sequence[str]],
+    T: torch.Tensor,
+    scores: torch.Tensor,
+) -> list[list[ActionChain]]:
+    """:func:`predict_batch`'s chains from sampled tokens ``T (B, N, L, 4, 4)`` and ``scores (B, N)``."""
     T_w = tokens_to_world(T, batch)
     out = []
     for b in range(T.shape[0]):

@@ -10,7 +10,7 @@ level. The denoising error at small noise is the score-matching term of the chai
 log-likelihood, so candidates in the middle of a mode score higher than those between modes or at
 its fringe. Two ways to get it (``SamplerConfig.ranking``):
 
-- ``"renoise"`` (default): the final candidate re-noised at the levels ``rank_levels`` with fixed
+- ``"renoise"``: the final candidate re-noised at the levels ``rank_levels`` with fixed
   noise, all levels denoised in one extra network call (at 32 candidates and two levels about 1.5
   reverse steps of time).
 - ``"last_step"``: the reverse process's own last step, no extra network call. Its input ``T_K``
@@ -21,10 +21,16 @@ its fringe. Two ways to get it (``SamplerConfig.ranking``):
 
 On the shipped model's held-out scenes the two order the candidates about equally well, but with
 the arm ``"last_step"`` lost grasp episodes (``docs/policy.md``, "The math").
+
+Both measure closeness to a mode, not success. ``"learned"`` ranks by the policy's ranking head
+instead (:mod:`comok.policy.ranker`: the predicted chance that the candidate succeeds when
+executed), which needs a head fit on the scene's task; ``"auto"`` (default) takes it for the
+scenes whose task the head knows and ``"renoise"`` for the others.
 """
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, replace
 
 import torch
@@ -32,8 +38,9 @@ import torch
 from comok.errors import InvalidInputError
 from comok.policy.diffusion import NoiseSchedule, add_noise, normalise, sample, tangent_between
 from comok.policy.model import ComokPolicy, PolicyInputs, SceneMemory
+from comok.policy.ranker import Ranker
 
-RANKINGS = ("renoise", "last_step")
+RANKINGS = ("auto", "learned", "renoise", "last_step")
 """The ranking scores of :class:`SamplerConfig` (module docstring)."""
 
 
@@ -53,7 +60,7 @@ class SamplerConfig:
     num_candidates: int = 32
     steps: int = 8
     eta: float = 1.0
-    ranking: str = "renoise"
+    ranking: str = "auto"
     rank_levels: tuple[float, ...] = (0.01, 0.03)
 
     def __post_init__(self) -> None:
@@ -96,10 +103,14 @@ def sample_candidates(
     inputs: PolicyInputs,
     cfg: SamplerConfig | None = None,
     generator: torch.Generator | None = None,
+    ranker: Ranker | None = None,
+    tasks: Sequence[str] | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Candidate pose tokens ``(B, N, L, 4, 4)`` (normalised scene units; padded slots identity)
-    and ranking scores ``(B, N)``."""
+    and ranking scores ``(B, N)``; ``ranker`` and the scenes' task names ``tasks`` for the
+    ``"learned"`` and ``"auto"`` rankings."""
     cfg = cfg or SamplerConfig()
+    learned = learned_rows(cfg.ranking, ranker, tasks, inputs.points.shape[0])
     model.eval()
     schedule = NoiseSchedule.for_policy(model.cfg)
     memory = model.encode(inputs)
@@ -118,12 +129,42 @@ def sample_candidates(
     if cfg.ranking == "last_step":
         (_, _, T0_before), (T_last, s_last, T0_last) = calls
         score = last_step_score(compact, T_last, s_last, T0_last, T0_before, schedule)
+    elif learned.all():
+        score = torch.zeros(B, N)
     else:
         score = ranking_score(model, compact, T_real, schedule, cfg.rank_levels, generator)
+    if learned.any():
+        assert ranker is not None
+        score = torch.where(learned[:, None], ranker.scores(model, compact, T_real), score)
     T = torch.eye(4).expand(B, N, L, 4, 4).clone()
     T[:, :, slots] = T_real
     padded = ~memory.pose_valid[:, None, :, None, None]  # slots real in another scene of the batch
     return torch.where(padded, torch.eye(4), T), score
+
+
+def learned_rows(ranking: str, ranker: Ranker | None, tasks: Sequence[str] | None, batch: int) -> torch.Tensor:
+    """Which of ``batch`` scenes ``(B,)`` the ranking head ranks: none unless ``ranking`` is
+    ``"learned"`` or ``"auto"``; those whose task the head was fit on. ``"learned"`` asks for all
+    of them, and an error names the fix where the head is missing or does not know a task."""
+    if ranking not in ("learned", "auto"):
+        return torch.zeros(batch, dtype=torch.bool)
+    if ranker is None or tasks is None:
+        if ranking == "learned":
+            raise InvalidInputError(
+                "ranking",
+                "'learned' needs the model's ranking head and the scenes' tasks",
+                "fit a head with `comok ranker fit`, or rank by 'renoise'",
+            )
+        return torch.zeros(batch, dtype=torch.bool)
+    rows = torch.tensor([t in ranker.tasks for t in tasks], dtype=torch.bool)
+    if ranking == "learned" and not rows.all():
+        unknown = sorted({t for t in tasks if t not in ranker.tasks})
+        raise InvalidInputError(
+            "ranking",
+            f"the ranking head does not know {unknown} (it knows {list(ranker.tasks)})",
+            "label and fit those tasks with `comok ranker`, or rank by 'auto'",
+        )
+    return rows
 
 
 def last_step_score(

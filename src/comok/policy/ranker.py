@@ -1,0 +1,226 @@
+"""The learned ranking head: the chance that a sampled candidate succeeds when executed.
+
+The denoiser's own ranking score (:mod:`comok.policy.sampler`, ``"renoise"``) says how near a
+candidate lies to a mode of the learned distribution, which is not whether it works: a grasp a few
+millimetres into a mug's wall sits as near a mode as one that clears it. The ranking head is a
+small classifier on the frozen network's last pose states, trained on the network's own
+candidates of training scenes, each executed in its world and checked
+(:mod:`comok.policy.ranker_labels`); it ranks a scene's candidates by the predicted chance of
+success. The policy network itself is unchanged.
+
+Features ``(B, N, F)`` of candidates ``T (B, N, L, 4, 4)`` (normalised scene units): the network
+reads each candidate at its lowest noise level ``s_min`` (:meth:`ComokPolicy.pose_states`, in the
+scene's frame, pose patches and all); per stage ``s < s_max`` the mean and the maximum of its real
+slots' states, zeros for a stage the chain does not have; ``F = 2 s_max width``.
+
+Head: ``LayerNorm(F) -> Linear(F, hidden) -> GELU -> Dropout -> Linear(hidden, 1)``, a logit.
+Fit by :func:`fit_ranker` on the features of the labelled candidates (computed once, the network
+frozen) with AdamW and the binary cross-entropy, on all but ``val_share`` of the labelled scenes;
+the rest measure it (ranked top-k success against the renoise order). It only scores the tasks it
+was fit on (``tasks``); other tasks keep the sampler's score.
+
+Files in the model folder beside ``model.safetensors``: ``ranker.safetensors`` (the head) and
+``ranker.json`` (its config, tasks, the fit's figures and the SHA-256 of the ``model.safetensors``
+it read, so a head cannot be used with other network weights).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import torch
+from safetensors import SafetensorError
+from safetensors.torch import load as load_safetensors
+from safetensors.torch import save as save_safetensors
+from torch import nn
+
+from comok.errors import ComokError, InvalidInputError
+from comok.fileio import atomic_write_bytes, atomic_write_text
+from comok.policy.model import ComokPolicy, SceneMemory
+
+RANKER_CONFIG, RANKER_WEIGHTS = "ranker.json", "ranker.safetensors"
+FORMAT = "comok.ranker/1"
+
+
+class RankerError(ComokError):
+    """A ranking head's files are missing, corrupt, or were fit on other network weights."""
+
+
+@dataclass(frozen=True)
+class RankerConfig:
+    """Attributes: hidden width and dropout of the head; the fit's steps, batch, learning rate,
+    weight decay and seed; val_share: the share of labelled scenes held back to measure it;
+    top_k: the k of the reported top-k success."""
+
+    hidden: int = 128
+    dropout: float = 0.1
+    steps: int = 3000
+    batch: int = 256
+    lr: float = 1e-3
+    weight_decay: float = 0.05
+    seed: int = 0
+    val_share: float = 0.15
+    top_k: int = 6
+
+    def __post_init__(self) -> None:
+        for key in ("hidden", "steps", "batch", "top_k"):
+            value = getattr(self, key)
+            if not isinstance(value, int) or value < 1:
+                raise InvalidInputError(f"ranker.{key}", f"must be an integer >= 1, got {value!r}")
+        if not 0.0 <= self.dropout < 1.0:
+            raise InvalidInputError("ranker.dropout", f"must be in [0, 1), got {self.dropout!r}")
+        if not 0.0 <= self.val_share < 1.0:
+            raise InvalidInputError("ranker.val_share", f"must be in [0, 1), got {self.val_share!r}")
+        if not self.lr > 0 or self.weight_decay < 0:
+            raise InvalidInputError(
+                "ranker.lr", f"lr must be > 0 and weight_decay >= 0, got {self.lr!r}, {self.weight_decay!r}"
+            )
+
+
+class RankingHead(nn.Module):
+    """Features ``(..., F)`` -> success logits ``(...)`` (module docstring)."""
+
+    def __init__(self, features: int, cfg: RankerConfig) -> None:
+        super().__init__()
+        self.net = nn.Sequential(
+            nn.LayerNorm(features),
+            nn.Linear(features, cfg.hidden),
+            nn.GELU(),
+            nn.Dropout(cfg.dropout),
+            nn.Linear(cfg.hidden, 1),
+        )
+
+    def forward(self, f: torch.Tensor) -> torch.Tensor:
+        out: torch.Tensor = self.net(f)[..., 0]
+        return out
+
+
+@dataclass
+class Ranker:
+    """A fitted head with the tasks it scores, its config and the weights digest it was fit on."""
+
+    head: RankingHead
+    tasks: tuple[str, ...]
+    cfg: RankerConfig
+    weights_digest: str
+    figures: dict[str, Any] = field(default_factory=dict)
+
+    def scores(self, model: ComokPolicy, memory: SceneMemory, T: torch.Tensor) -> torch.Tensor:
+        """Success logits ``(B, N)`` of candidates ``T (B, N, L, 4, 4)`` in the scenes of ``memory``
+        (full layout or compacted to its real slots, as the sampler gives them)."""
+        self.head.eval()
+        logits: torch.Tensor = self.head(candidate_features(model, memory, T))
+        return logits
+
+
+def feature_size(model: ComokPolicy) -> int:
+    return 2 * model.cfg.s_max * model.cfg.width
+
+
+def candidate_features(model: ComokPolicy, memory: SceneMemory, T: torch.Tensor) -> torch.Tensor:
+    """Features ``(B, N, F)`` of candidates ``T (B, N, L', 4, 4)`` (module docstring); ``memory``
+    is the scene memory whose pose slots ``T`` fills (the full layout, or the sampler's compacted
+    memory of real slots)."""
+    slots = memory.slots if memory.slots is not None else torch.arange(T.shape[2])
+    s = torch.full(T.shape[:2], model.cfg.s_min, dtype=T.dtype)
+    h = model.pose_states(memory, model.into_seen(memory, T), s)  # (B, N, L', D)
+    stage = model.slot_stage[slots]  # (L',)
+    parts = []
+    for st in range(model.cfg.s_max):
+        mine = (memory.pose_valid & (stage == st)[None])[:, None, :, None]  # (B, 1, L', 1)
+        count = mine.sum(2)
+        parts.append((h * mine).sum(2) / count.clamp(min=1))
+        top = torch.where(mine, h, torch.finfo(h.dtype).min).amax(2)
+        parts.append(torch.where(count > 0, top, 0.0))
+    return torch.cat(parts, -1)
+
+
+def weights_digest(folder: Path) -> str:
+    """SHA-256 of a model folder's ``model.safetensors``."""
+    from comok.policy.checkpoint import WEIGHTS
+
+    return hashlib.sha256((folder / WEIGHTS).read_bytes()).hexdigest()
+
+
+def save_ranker(folder: Path, ranker: Ranker) -> None:
+    """Write ``ranker.safetensors`` then ``ranker.json`` into a model folder, each atomically."""
+    state = {k: v.detach().contiguous().cpu() for k, v in ranker.head.state_dict().items()}
+    atomic_write_bytes(folder / RANKER_WEIGHTS, save_safetensors(state))
+    doc = {
+        "format": FORMAT,
+        "ranker": asdict(ranker.cfg),
+        "tasks": list(ranker.tasks),
+        "weights_sha256": ranker.weights_digest,
+        "figures": ranker.figures,
+    }
+    atomic_write_text(folder / RANKER_CONFIG, json.dumps(doc, indent=2, sort_keys=True) + "\n")
+
+
+def load_ranker(folder: Path, model: ComokPolicy) -> Ranker | None:
+    """The model folder's ranking head, None when it has none; a :class:`RankerError` naming the
+    file and the fix when it is corrupt or was fit on other network weights."""
+    path = folder / RANKER_CONFIG
+    if not path.is_file():
+        return None
+    try:
+        doc = json.loads(path.read_text("utf-8"))
+        if doc.get("format") != FORMAT:
+            raise ValueError(f"format {doc.get('format')!r}, expected {FORMAT!r}")
+        cfg = RankerConfig(**doc["ranker"])
+        tasks, digest = tuple(doc["tasks"]), str(doc["weights_sha256"])
+        weights = load_safetensors((folder / RANKER_WEIGHTS).read_bytes())
+        head = RankingHead(feature_size(model), cfg)
+        head.load_state_dict(weights)
+    except (OSError, ValueError, KeyError, TypeError, RuntimeError, SafetensorError) as exc:
+        raise RankerError(f"{path}: unreadable ranking head ({exc}); fit it again with `comok ranker fit`") from exc
+    if digest != weights_digest(folder):
+        raise RankerError(
+            f"{path}: the ranking head was fit on other network weights; fit it again with "
+            "`comok ranker fit`, or delete ranker.json and ranker.safetensors to rank by the sampler alone"
+        )
+    head.eval()
+    return Ranker(head, tasks, cfg, digest, doc.get("figures", {}))
+
+
+def top_k_success(logits: torch.Tensor, ok: torch.Tensor, k: int) -> float:
+    """Mean success of the ``k`` best-scored candidates per scene; ``logits``, ``ok`` ``(S, N)``."""
+    top = torch.argsort(logits, dim=1, descending=True)[:, :k]
+    return float(ok.gather(1, top).float().mean())
+
+
+def fit_head(
+    features: torch.Tensor,
+    ok: torch.Tensor,
+    train: torch.Tensor,
+    cfg: RankerConfig,
+    progress: bool = True,
+) -> RankingHead:
+    """Fit a head on the candidates ``features (S, N, F)`` / ``ok (S, N)`` of the scenes ``train``
+    (indices); the binary cross-entropy, AdamW with a cosine learning rate, seed ``cfg.seed``."""
+    from tqdm import tqdm
+
+    torch.manual_seed(cfg.seed)
+    head = RankingHead(features.shape[-1], cfg)
+    x, y = features[train].flatten(0, 1), ok[train].flatten(0, 1).float()
+    if len(x) == 0:
+        raise InvalidInputError(
+            "labels", "no labelled candidates to fit on", "label more scenes with `comok ranker label`"
+        )
+    opt = torch.optim.AdamW(head.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    gen = torch.Generator().manual_seed(cfg.seed)
+    head.train()
+    for step in tqdm(range(cfg.steps), desc="fit ranker", disable=not progress):
+        for group in opt.param_groups:
+            group["lr"] = cfg.lr * 0.5 * (1 + math.cos(math.pi * step / cfg.steps))
+        pick = torch.randint(len(x), (min(cfg.batch, len(x)),), generator=gen)
+        loss = nn.functional.binary_cross_entropy_with_logits(head(x[pick]), y[pick])
+        opt.zero_grad()
+        loss.backward()  # type: ignore[no-untyped-call]
+        opt.step()
+    head.eval()
+    return head
