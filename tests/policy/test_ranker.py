@@ -54,10 +54,37 @@ def test_features_of_the_full_layout_equal_those_of_the_compacted_slots() -> Non
         junk = T.clone()
         junk[:, :, list(PADDED_SLOTS), :3, 3] += 3.0
         assert torch.allclose(candidate_features(model, memory, junk), full, atol=1e-5)
-    assert full.shape == (2, 5, feature_size(model))
+    assert full.shape == (2, 5, feature_size(model, False))
     D = model.cfg.width
     assert torch.equal(full[..., 4 * D :], torch.zeros(2, 5, 2 * D))  # stage 2 is padding
     assert not torch.equal(full[..., : 2 * D], full[..., 2 * D : 4 * D])
+
+
+def test_the_held_objects_summary_is_zero_but_for_held_stages_and_leaves_the_network_alone() -> None:
+    """With ``moved``: the summary of the held mug's stage is there, in the full layout and the
+    compacted slots alike; the gripper stage's and the padded stage's parts are zero; and encoding
+    the held objects for the head does not change the network's output."""
+    from comok.policy.ranker import moved_summary
+
+    model = tiny_model()
+    x = random_inputs(2)
+    gen = torch.Generator().manual_seed(5)
+    with torch.no_grad():
+        plain, memory = model.encode(x), model.encode(x, moved=True)
+        T = se3.random_se3(2, 4, memory.pose_valid.shape[1], translation_std=0.3, generator=gen)
+        assert torch.equal(
+            model.denoise(plain, T, torch.full((2, 4), 0.1)), model.denoise(memory, T, torch.full((2, 4), 0.1))
+        )
+        full = candidate_features(model, memory, T, moved=True)
+        slots, compact = real_slots(memory)
+        assert torch.allclose(candidate_features(model, compact, T[:, :, slots], moved=True), full, atol=1e-5)
+        summary = moved_summary(model, memory, T, torch.arange(T.shape[2])).view(2, 4, 3, -1)
+    assert full.shape == (2, 4, feature_size(model, True))
+    assert torch.equal(summary[:, :, 0], torch.zeros_like(summary[:, :, 0]))  # gripper stage
+    assert torch.equal(summary[:, :, 2], torch.zeros_like(summary[:, :, 2]))  # padded stage
+    assert bool(torch.isfinite(summary).all()) and summary[:, :, 1].abs().sum() > 0
+    with pytest.raises(InvalidInputError, match="moved=True"):
+        candidate_features(model, plain, T, moved=True)
 
 
 def test_the_head_learns_which_candidates_succeed() -> None:
@@ -98,11 +125,11 @@ def test_save_load_round_trip_and_the_weights_it_was_fit_on(tmp_path: Path) -> N
     folder = fake_model_folder(tmp_path, model)
     assert load_ranker(folder, model) is None  # no head: the sampler ranks alone
     torch.manual_seed(2)
-    head = RankingHead(feature_size(model), RankerConfig(hidden=8))
-    save_ranker(folder, Ranker(head, ("grasp",), RankerConfig(hidden=8), weights_digest(folder), {"x": 1}))
+    head = RankingHead(feature_size(model, False), RankerConfig(hidden=8, moved=False))
+    save_ranker(folder, Ranker(head, ("grasp",), RankerConfig(hidden=8, moved=False), weights_digest(folder), {"x": 1}))
     loaded = load_ranker(folder, model)
     assert loaded is not None and loaded.tasks == ("grasp",) and loaded.figures == {"x": 1}
-    f = torch.randn(3, feature_size(model))
+    f = torch.randn(3, feature_size(model, False))
     with torch.no_grad():
         assert torch.equal(loaded.head(f), head.eval()(f))
 
@@ -123,7 +150,12 @@ def test_the_sampler_ranks_by_the_head_where_it_knows_the_task() -> None:
     model = tiny_model()
     x = random_inputs(2)
     torch.manual_seed(3)
-    ranker = Ranker(RankingHead(feature_size(model), RankerConfig(hidden=8)).eval(), ("grasp",), RankerConfig(), "")
+    ranker = Ranker(
+        RankingHead(feature_size(model, False), RankerConfig(hidden=8, moved=False)).eval(),
+        ("grasp",),
+        RankerConfig(moved=False),
+        "",
+    )
     cfg = SamplerConfig(num_candidates=5, steps=3)
     T_plain, renoise = sample_candidates(model, x, cfg, torch.Generator().manual_seed(4))
     T, score = sample_candidates(model, x, cfg, torch.Generator().manual_seed(4), ranker, ["grasp", "pour"])
@@ -144,8 +176,9 @@ def test_the_sampler_ranks_by_the_head_where_it_knows_the_task() -> None:
 
 @pytest.mark.slow
 def test_label_fit_and_predict_with_the_shipped_model(tmp_path: Path) -> None:
-    """End to end on two generated training grasp scenes: label (and resume, which labels
-    nothing more), fit, load with the model, and the sampler ranks by the head."""
+    """End to end on two generated training grasp scenes: label the first, then the one after
+    it, then both (which labels nothing more), fit, load with the model, and the sampler ranks by
+    the head."""
     from comok.cli.main import main
     from comok.data.loader import collate
     from comok.policy.checkpoint import DEFAULT_MODEL
@@ -160,7 +193,8 @@ def test_label_fit_and_predict_with_the_shipped_model(tmp_path: Path) -> None:
     shutil.copytree(DEFAULT_MODEL, folder, ignore=shutil.ignore_patterns("ranker.*"))
     policy = load_policy(folder)
     labels = tmp_path / "labels"
-    assert label_candidates(policy, [data], labels, ["grasp"], 2, candidates=4, progress=False) == 2
+    assert label_candidates(policy, [data], labels, ["grasp"], 1, candidates=4, progress=False) == 1
+    assert label_candidates(policy, [data], labels, ["grasp"], 1, candidates=4, progress=False, first=1) == 1
     assert label_candidates(policy, [data], labels, ["grasp"], 2, candidates=4, progress=False) == 0
     with pytest.raises(InvalidInputError, match="another job"):
         label_candidates(policy, [data], labels, ["grasp"], 2, candidates=4, seed=1, progress=False)

@@ -22,6 +22,7 @@ def register(sub: Any) -> None:
     lab.add_argument("--data", nargs="+", required=True, metavar="DIR", help="dataset folder(s) holding the split")
     lab.add_argument("--tasks", nargs="+", required=True, choices=TASK_NAMES)
     lab.add_argument("--scenes", type=int, required=True, help="scenes per task (the first of the data)")
+    lab.add_argument("--first", type=int, default=0, help="skip this many scenes of each task first (default 0)")
     lab.add_argument("--candidates", type=int, default=16, help="candidates per scene (default 16)")
     lab.add_argument("--split", default="train", choices=("train", "heldout"))
     lab.add_argument("--seed", type=int, default=0)
@@ -44,7 +45,7 @@ def run_label(args: argparse.Namespace) -> int:
     policy = load_policy(args.checkpoint)
     done = label_candidates(
         policy, args.data, args.out, args.tasks, args.scenes, args.candidates, args.split, args.seed,
-        progress=not args.no_progress,
+        progress=not args.no_progress, first=args.first,
     )  # fmt: skip
     print(f"labelled {done} scenes into {args.out}")
     return 0

@@ -275,7 +275,10 @@ class ComokPolicy(nn.Module):
         self.register_buffer("slot_stage", slots // (1 + cfg.k_max), persistent=False)
         self.register_buffer("slot_index", slots % (1 + cfg.k_max), persistent=False)
 
-    def encode(self, x: PolicyInputs) -> SceneMemory:
+    def encode(self, x: PolicyInputs, moved: bool = False) -> SceneMemory:
+        """The scene memory of inputs ``x``; ``moved``: also the held objects' anchors and clouds
+        (:mod:`comok.policy.moved`) when the network itself does not read them (for the ranking
+        head), which leaves the network's output unchanged."""
         cfg = self.cfg
         B = x.points.shape[0]
         grouping = x.grouping or make_grouping(cfg, x.points, x.point_mask, x.regions)
@@ -319,7 +322,7 @@ class ComokPolicy(nn.Module):
         memory = SceneMemory(tokens, kv, cross, context, valid, slot_regions=regions, canonical=turn)
         if cfg.pose_patch:
             memory = replace(memory, cloud=CloudIndex(points, x.point_mask))
-        if cfg.moved_object:  # each stage's o_manipulated tokens: after the whole cloud's, region 2 s
+        if cfg.moved_object or moved:  # each stage's o_manipulated tokens: after the whole cloud's, region 2 s
             g = cfg.groups_per_region
             first = cfg.groups_all + 2 * g * torch.arange(cfg.s_max, device=points.device)
             tok = (first[:, None] + torch.arange(g, device=points.device)).flatten()  # (S g,)

@@ -29,6 +29,7 @@ once per scene.
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from dataclasses import dataclass
 
 import torch
@@ -101,6 +102,21 @@ def moved_features(
     return torch.cat((u, dist, reach, offset / radius), dim=-1)
 
 
+def held_stage_slots(
+    moved: MovedObjects, slots: torch.Tensor, k_max: int
+) -> Iterator[tuple[int, CloudIndex, int, torch.Tensor]]:
+    """Per stage that some scene of the batch moves an object in, with its affordance and frame
+    slots among ``slots (L',)`` (layout slot numbers): ``(stage, its cloud without the object, the
+    affordance's position in slots, the frames' positions (K',))``."""
+    K1 = 1 + k_max
+    stage, index = slots // K1, slots % K1
+    for s, cloud in enumerate(moved.clouds):
+        frames = ((stage == s) & (index > 0)).nonzero().flatten()
+        aff = ((stage == s) & (index == 0)).nonzero().flatten()
+        if cloud is not None and len(frames) and len(aff):
+            yield s, cloud, int(aff[0]), frames
+
+
 class MovedObjectEncoder(nn.Module):
     """Each held-object action frame's moved anchors -> one ``(B, N, L, W)`` term of its token
     (module docstring); zero for every other slot."""
@@ -116,15 +132,9 @@ class MovedObjectEncoder(nn.Module):
     def forward(self, moved: MovedObjects, T: torch.Tensor, slots: torch.Tensor) -> torch.Tensor:
         """``T (B, N, L', 4, 4)`` at the pose slots ``slots (L',)`` of the layout (all of them in
         training, the real ones when sampling) -> ``(B, N, L', W)``."""
-        K1 = 1 + self.k_max
-        stage, index = slots // K1, slots % K1
         out = T.new_zeros(*T.shape[:3], self.out.out_features)
-        for s, cloud in enumerate(moved.clouds):
-            frames = ((stage == s) & (index > 0)).nonzero().flatten()
-            aff = ((stage == s) & (index == 0)).nonzero().flatten()
-            if cloud is None or len(frames) == 0 or len(aff) == 0:
-                continue  # no scene of the batch moves an object in this stage
-            feats = moved_features(cloud, moved.anchors[:, s], T[:, :, aff[0]], T[:, :, frames], self.radius)
+        for s, cloud, aff, frames in held_stage_slots(moved, slots, self.k_max):
+            feats = moved_features(cloud, moved.anchors[:, s], T[:, :, aff], T[:, :, frames], self.radius)
             f = self.anchor_net(feats)  # (B, N, K, M, H)
             mask = moved.anchor_mask[:, s][:, None, None, :, None]  # (B, 1, 1, M, 1)
             mean = (f * mask).sum(-2) / mask.sum(-2).clamp(min=1)

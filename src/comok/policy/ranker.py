@@ -42,6 +42,7 @@ from torch import nn
 from comok.errors import ComokError, InvalidInputError
 from comok.fileio import atomic_write_bytes, atomic_write_text
 from comok.policy.model import ComokPolicy, SceneMemory
+from comok.policy.moved import FEATURES, held_stage_slots, moved_features
 
 RANKER_CONFIG, RANKER_WEIGHTS = "ranker.json", "ranker.safetensors"
 FORMAT = "comok.ranker/1"
@@ -55,7 +56,8 @@ class RankerError(ComokError):
 class RankerConfig:
     """Attributes: hidden width and dropout of the head; the fit's steps, batch, learning rate,
     weight decay and seed; val_share: the share of labelled scenes held back to measure it;
-    top_k: the k of the reported top-k success."""
+    top_k: the k of the reported top-k success; moved: also read what lies around each held
+    object where the candidate's frames move it (module docstring)."""
 
     hidden: int = 128
     dropout: float = 0.1
@@ -66,6 +68,7 @@ class RankerConfig:
     seed: int = 0
     val_share: float = 0.15
     top_k: int = 6
+    moved: bool = True
 
     def __post_init__(self) -> None:
         for key in ("hidden", "steps", "batch", "top_k"):
@@ -114,18 +117,19 @@ class Ranker:
         """Success logits ``(B, N)`` of candidates ``T (B, N, L, 4, 4)`` in the scenes of ``memory``
         (full layout or compacted to its real slots, as the sampler gives them)."""
         self.head.eval()
-        logits: torch.Tensor = self.head(candidate_features(model, memory, T))
+        logits: torch.Tensor = self.head(candidate_features(model, memory, T, self.cfg.moved))
         return logits
 
 
-def feature_size(model: ComokPolicy) -> int:
-    return 2 * model.cfg.s_max * model.cfg.width
+def feature_size(model: ComokPolicy, moved: bool) -> int:
+    cfg = model.cfg
+    return 2 * cfg.s_max * cfg.width + (cfg.s_max * cfg.k_max * 3 * FEATURES if moved else 0)
 
 
-def candidate_features(model: ComokPolicy, memory: SceneMemory, T: torch.Tensor) -> torch.Tensor:
+def candidate_features(model: ComokPolicy, memory: SceneMemory, T: torch.Tensor, moved: bool = False) -> torch.Tensor:
     """Features ``(B, N, F)`` of candidates ``T (B, N, L', 4, 4)`` (module docstring); ``memory``
     is the scene memory whose pose slots ``T`` fills (the full layout, or the sampler's compacted
-    memory of real slots)."""
+    memory of real slots), with its held objects (``encode(x, moved=True)``) when ``moved``."""
     slots = memory.slots if memory.slots is not None else torch.arange(T.shape[2])
     s = torch.full(T.shape[:2], model.cfg.s_min, dtype=T.dtype)
     h = model.pose_states(memory, model.into_seen(memory, T), s)  # (B, N, L', D)
@@ -137,7 +141,33 @@ def candidate_features(model: ComokPolicy, memory: SceneMemory, T: torch.Tensor)
         parts.append((h * mine).sum(2) / count.clamp(min=1))
         top = torch.where(mine, h, torch.finfo(h.dtype).min).amax(2)
         parts.append(torch.where(count > 0, top, 0.0))
+    if moved:
+        parts.append(moved_summary(model, memory, T, slots))
     return torch.cat(parts, -1)
+
+
+def moved_summary(model: ComokPolicy, memory: SceneMemory, T: torch.Tensor, slots: torch.Tensor) -> torch.Tensor:
+    """``(B, N, S K 3 FEATURES)``: per held-object stage and frame, the mean, minimum and maximum
+    over the object's anchors of what each reads where the frame moves it
+    (:func:`comok.policy.moved.moved_features`, in the frame the network sees the scene in); zeros
+    for gripper stages, absent frames and scenes without the stage."""
+    if memory.moved is None:
+        raise InvalidInputError("memory", "has no held objects", "encode the scene with encode(x, moved=True)")
+    cfg = model.cfg
+    B, N = T.shape[:2]
+    out = T.new_zeros(B, N, cfg.s_max, cfg.k_max, 3, FEATURES)
+    T_seen = model.into_seen(memory, T)
+    frame_of = (slots % (1 + cfg.k_max)) - 1
+    for s, cloud, aff, frames in held_stage_slots(memory.moved, slots, cfg.k_max):
+        f = moved_features(cloud, memory.moved.anchors[:, s], T_seen[:, :, aff], T_seen[:, :, frames], cfg.moved_radius)
+        mask = memory.moved.anchor_mask[:, s][:, None, None, :, None]  # (B, 1, 1, M, 1)
+        real = mask.any(-2, keepdim=True) & memory.pose_valid[:, None, frames, None, None]  # (B, 1, K', 1, 1)
+        mean = (f * mask).sum(-2) / mask.sum(-2).clamp(min=1)
+        low = f.masked_fill(~mask, torch.inf).amin(-2)
+        high = f.masked_fill(~mask, -torch.inf).amax(-2)
+        both = torch.stack((mean, low, high), -2)  # (B, N, K', 3, FEATURES)
+        out[:, :, s, frame_of[frames]] = torch.where(real, both, 0.0)
+    return out.flatten(2)
 
 
 def weights_digest(folder: Path) -> str:
@@ -174,7 +204,7 @@ def load_ranker(folder: Path, model: ComokPolicy) -> Ranker | None:
         cfg = RankerConfig(**doc["ranker"])
         tasks, digest = tuple(doc["tasks"]), str(doc["weights_sha256"])
         weights = load_safetensors((folder / RANKER_WEIGHTS).read_bytes())
-        head = RankingHead(feature_size(model), cfg)
+        head = RankingHead(feature_size(model, cfg.moved), cfg)
         head.load_state_dict(weights)
     except (OSError, ValueError, KeyError, TypeError, RuntimeError, SafetensorError) as exc:
         raise RankerError(f"{path}: unreadable ranking head ({exc}); fit it again with `comok ranker fit`") from exc

@@ -70,9 +70,11 @@ def label_candidates(
     split: str = "train",
     seed: int = 0,
     progress: bool = True,
+    first: int = 0,
 ) -> int:
-    """Label candidates of ``scenes`` samples per task into ``out`` (module docstring); returns the
-    number of scenes labelled by this call (those already there are skipped)."""
+    """Label candidates of ``scenes`` samples per task, from its ``first``, into ``out`` (module
+    docstring); returns the number of scenes labelled by this call (those already there are
+    skipped, also when another job wrote them meanwhile)."""
     from tqdm import tqdm
 
     out = Path(out)
@@ -92,8 +94,12 @@ def label_candidates(
         "weights_sha256": weights_digest(policy.path),
     }
     write_manifest(out, manifest)
-    todo = [(t, i) for t in tasks for i in task_indices(dataset, t, scenes) if not scene_file(out, t, i).exists()]
+    wanted = [(t, i) for t in tasks for i in task_indices(dataset, t, first + scenes)[first:]]
+    todo = [(t, i) for t, i in wanted if not scene_file(out, t, i).exists()]
+    done = 0
     for task, i in tqdm(todo, desc="label candidates", disable=not progress):
+        if scene_file(out, task, i).exists():
+            continue
         record = dataset.record(i)
         batch = collate([dataset[i]])
         gen = torch.Generator().manual_seed(seed * 100_003 + i)
@@ -105,7 +111,8 @@ def label_candidates(
         buffer = io.BytesIO()
         np.savez(buffer, tokens=T[0, order].numpy().astype(np.float32), ok=ok)
         atomic_write_bytes(scene_file(out, task, i), buffer.getvalue())
-    return len(todo)
+        done += 1
+    return done
 
 
 def read_labels(out: str | Path) -> tuple[dict[str, Any], list[tuple[str, int, np.ndarray, np.ndarray]]]:
@@ -135,16 +142,25 @@ def read_labels(out: str | Path) -> tuple[dict[str, Any], list[tuple[str, int, n
 
 @torch.inference_mode()
 def labelled_features(
-    policy: LoadedPolicy, manifest: dict[str, Any], scenes: Sequence[tuple[str, int, Any, Any]], progress: bool
+    policy: LoadedPolicy,
+    manifest: dict[str, Any],
+    scenes: Sequence[tuple[str, int, Any, Any]],
+    progress: bool,
+    moved: bool = True,
 ) -> torch.Tensor:
-    """The features ``(S, N, F)`` of every labelled candidate (equal ``N`` across scenes)."""
+    """The features ``(S, N, F)`` of every labelled candidate (equal ``N`` across scenes; with the
+    held objects' summary when ``moved``)."""
     from tqdm import tqdm
 
     dataset, _ = eval_dataset(policy, manifest["data"], manifest["split"])
     out = []
     for _, i, tokens, _ in tqdm(scenes, desc="ranker features", disable=not progress):
         inputs = inputs_from_batch(collate([dataset[i]]), policy.texts)
-        out.append(candidate_features(policy.model, policy.model.encode(inputs), torch.from_numpy(tokens)[None])[0])
+        out.append(
+            candidate_features(policy.model, policy.model.encode(inputs, moved), torch.from_numpy(tokens)[None], moved)[
+                0
+            ]
+        )
     return torch.stack(out)
 
 
@@ -163,7 +179,7 @@ def fit_ranker(
         raise InvalidInputError(
             str(labels), "scenes hold different candidate counts", "label every scene with one --candidates"
         )
-    features = labelled_features(policy, manifest, scenes, progress)
+    features = labelled_features(policy, manifest, scenes, progress, cfg.moved)
     ok = torch.from_numpy(np.stack([s[3] for s in scenes]))
     tasks = np.array([s[0] for s in scenes])
     perm = torch.randperm(len(scenes), generator=torch.Generator().manual_seed(cfg.seed))

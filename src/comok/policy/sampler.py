@@ -113,7 +113,7 @@ def sample_candidates(
     learned = learned_rows(cfg.ranking, ranker, tasks, inputs.points.shape[0])
     model.eval()
     schedule = NoiseSchedule.for_policy(model.cfg)
-    memory = model.encode(inputs)
+    memory = model.encode(inputs, moved=ranker is not None and ranker.cfg.moved and bool(learned.any()))
     B, L = memory.pose_valid.shape
     slots, compact = real_slots(memory)
     N = cfg.num_candidates
