@@ -40,3 +40,13 @@ def test_shipped_model_loads_and_samples() -> None:
     R = T[..., :3, :3]
     assert torch.isfinite(T).all() and torch.isfinite(score).all()
     assert torch.allclose(R.transpose(-1, -2) @ R, torch.eye(3).expand_as(R), atol=1e-4)
+
+
+def test_the_shipped_model_carries_its_ranking_head() -> None:
+    """The shipped folder's ranking head loads beside its weights (its digest matches) and ranks
+    the two tasks it was fit on, reading the held object."""
+    policy = load_default_policy()
+    assert policy.ranker is not None
+    assert policy.ranker.tasks == ("grasp", "stable_placement") and policy.ranker.cfg.moved
+    figures = policy.ranker.figures
+    assert figures["grasp"]["top6_ranker"] > figures["grasp"]["top6_sampler"]
