@@ -78,7 +78,7 @@ def test_the_held_objects_summary_is_zero_but_for_held_stages_and_leaves_the_net
         full = candidate_features(model, memory, T, moved=True)
         slots, compact = real_slots(memory)
         assert torch.allclose(candidate_features(model, compact, T[:, :, slots], moved=True), full, atol=1e-5)
-        summary = moved_summary(model, memory, T, torch.arange(T.shape[2])).view(2, 4, 3, -1)
+        summary = moved_summary(model, memory, model.into_seen(memory, T), torch.arange(T.shape[2])).view(2, 4, 3, -1)
     assert full.shape == (2, 4, feature_size(model, True))
     assert torch.equal(summary[:, :, 0], torch.zeros_like(summary[:, :, 0]))  # gripper stage
     assert torch.equal(summary[:, :, 2], torch.zeros_like(summary[:, :, 2]))  # padded stage

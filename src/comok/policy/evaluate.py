@@ -60,7 +60,7 @@ from comok.planning.ordering import order_candidates
 from comok.planning.refine import refine_candidates
 from comok.policy.checkpoint import LoadedPolicy
 from comok.policy.predict import predict_batch
-from comok.policy.sampler import SamplerConfig
+from comok.policy.sampler import HEAD_RANKINGS, SamplerConfig
 from comok.sensors import PointCloud
 
 SPARSE = ("mug_on_rack", "cable_insertion")
@@ -234,7 +234,7 @@ def evaluate_actions(
 
 def ranking_head(policy: LoadedPolicy, ranking: str) -> list[str]:
     """The tasks whose candidates the policy's ranking head orders under ``ranking``."""
-    if policy.ranker is None or ranking not in ("auto", "learned"):
+    if policy.ranker is None or ranking not in HEAD_RANKINGS:
         return []
     return list(policy.ranker.tasks)
 

@@ -132,7 +132,8 @@ def candidate_features(model: ComokPolicy, memory: SceneMemory, T: torch.Tensor,
     memory of real slots), with its held objects (``encode(x, moved=True)``) when ``moved``."""
     slots = memory.slots if memory.slots is not None else torch.arange(T.shape[2])
     s = torch.full(T.shape[:2], model.cfg.s_min, dtype=T.dtype)
-    h = model.pose_states(memory, model.into_seen(memory, T), s)  # (B, N, L', D)
+    T_seen = model.into_seen(memory, T)
+    h = model.pose_states(memory, T_seen, s)  # (B, N, L', D)
     stage = model.slot_stage[slots]  # (L',)
     parts = []
     for st in range(model.cfg.s_max):
@@ -142,21 +143,21 @@ def candidate_features(model: ComokPolicy, memory: SceneMemory, T: torch.Tensor,
         top = torch.where(mine, h, torch.finfo(h.dtype).min).amax(2)
         parts.append(torch.where(count > 0, top, 0.0))
     if moved:
-        parts.append(moved_summary(model, memory, T, slots))
+        parts.append(moved_summary(model, memory, T_seen, slots))
     return torch.cat(parts, -1)
 
 
-def moved_summary(model: ComokPolicy, memory: SceneMemory, T: torch.Tensor, slots: torch.Tensor) -> torch.Tensor:
-    """``(B, N, S K 3 FEATURES)``: per held-object stage and frame, the mean, minimum and maximum
-    over the object's anchors of what each reads where the frame moves it
-    (:func:`comok.policy.moved.moved_features`, in the frame the network sees the scene in); zeros
-    for gripper stages, absent frames and scenes without the stage."""
+def moved_summary(model: ComokPolicy, memory: SceneMemory, T_seen: torch.Tensor, slots: torch.Tensor) -> torch.Tensor:
+    """``(B, N, S K 3 FEATURES)`` of candidates ``T_seen (B, N, L', 4, 4)`` seen in the scene's
+    frame (``model.into_seen``) at the layout slots ``slots (L',)``: per held-object stage and
+    frame, the mean, minimum and maximum over the object's anchors of what each reads where the
+    frame moves it (:func:`comok.policy.moved.moved_features`); zeros for gripper stages, absent
+    frames and scenes without the stage."""
     if memory.moved is None:
         raise InvalidInputError("memory", "has no held objects", "encode the scene with encode(x, moved=True)")
     cfg = model.cfg
-    B, N = T.shape[:2]
-    out = T.new_zeros(B, N, cfg.s_max, cfg.k_max, 3, FEATURES)
-    T_seen = model.into_seen(memory, T)
+    B, N = T_seen.shape[:2]
+    out = T_seen.new_zeros(B, N, cfg.s_max, cfg.k_max, 3, FEATURES)
     frame_of = (slots % (1 + cfg.k_max)) - 1
     for s, cloud, aff, frames in held_stage_slots(memory.moved, slots, cfg.k_max):
         f = moved_features(cloud, memory.moved.anchors[:, s], T_seen[:, :, aff], T_seen[:, :, frames], cfg.moved_radius)

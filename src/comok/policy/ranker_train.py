@@ -155,12 +155,8 @@ def labelled_features(
     dataset, _ = eval_dataset(policy, manifest["data"], manifest["split"])
     out = []
     for _, i, tokens, _ in tqdm(scenes, desc="ranker features", disable=not progress):
-        inputs = inputs_from_batch(collate([dataset[i]]), policy.texts)
-        out.append(
-            candidate_features(policy.model, policy.model.encode(inputs, moved), torch.from_numpy(tokens)[None], moved)[
-                0
-            ]
-        )
+        memory = policy.model.encode(inputs_from_batch(collate([dataset[i]]), policy.texts), moved)
+        out.append(candidate_features(policy.model, memory, torch.from_numpy(tokens)[None], moved)[0])
     return torch.stack(out)
 
 
@@ -190,7 +186,7 @@ def fit_ranker(
     with torch.no_grad():
         logits = head(features)
     for task in sorted(set(tasks.tolist())):
-        rows = val[torch.from_numpy(tasks[val.numpy()] == task)] if n_val else val
+        rows = val[torch.from_numpy(tasks[val.numpy()] == task)]
         if len(rows) == 0:
             continue
         k = min(cfg.top_k, ok.shape[1])

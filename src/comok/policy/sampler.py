@@ -43,6 +43,9 @@ from comok.policy.ranker import Ranker
 RANKINGS = ("auto", "learned", "renoise", "last_step")
 """The ranking scores of :class:`SamplerConfig` (module docstring)."""
 
+HEAD_RANKINGS = ("auto", "learned")
+"""The rankings under which the policy's ranking head orders the scenes of its tasks."""
+
 
 @dataclass(frozen=True)
 class SamplerConfig:
@@ -146,7 +149,7 @@ def learned_rows(ranking: str, ranker: Ranker | None, tasks: Sequence[str] | Non
     """Which of ``batch`` scenes ``(B,)`` the ranking head ranks: none unless ``ranking`` is
     ``"learned"`` or ``"auto"``; those whose task the head was fit on. ``"learned"`` asks for all
     of them, and an error names the fix where the head is missing or does not know a task."""
-    if ranking not in ("learned", "auto"):
+    if ranking not in HEAD_RANKINGS:
         return torch.zeros(batch, dtype=torch.bool)
     if ranker is None or tasks is None:
         if ranking == "learned":
