@@ -563,3 +563,28 @@ def test_faces_frame_of_a_scene_is_that_of_its_last_stages_env_region() -> None:
     x = replace(x, points=points)
     assert off_faces(frame_angle(scene_turn(x, "faces")[0]), yaw) < 1.5
     assert not torch.allclose(scene_turn(x, "faces"), scene_turn(x, "axis"), atol=1e-3)
+
+
+@pytest.mark.parametrize("options", [{}, {"relative_attention": True}, {"stage_attention_mask": True}])
+def test_a_scene_alone_gives_what_it_gives_in_a_batch(options: dict[str, bool]) -> None:
+    """Alone (as the sampler sees a scene), the tokens the scene lacks are dropped and, where
+    nothing is left to mask, no mask is applied, over the scene tokens and over the chain's real
+    slots; the outputs are those the scene has in a batch beside one with a third stage, where
+    the same tokens stay and are masked."""
+    from comok.policy.sampler import real_slots
+
+    m = model(replace(TINY, **options))
+    x = random_inputs(B)
+    gen = torch.Generator().manual_seed(4)
+    x.stage_mask[1, 2] = x.frame_mask[1, 2, 0] = True  # scene 1 has a third stage, scene 0 does not
+    x.stage_text[1, 2] = torch.nn.functional.normalize(torch.randn(x.stage_text.shape[-1], generator=gen), dim=-1)
+    x.env[1, 2], x.manipulated[1, 2] = x.env[1, 1], x.manipulated[1, 1]
+    T, s = poses()
+    with torch.no_grad():
+        batch = m.denoise(m.encode(x), T, s)
+        memory = m.encode(x.index(slice(0, 1)))
+        slots, compact = real_slots(memory)
+        alone = m.denoise(compact, T[:1, :, slots], s[:1])
+    assert memory.tokens.shape[1] < m.encode(x).tokens.shape[1]  # the third stage's tokens are gone
+    assert compact.pose_valid.all() and (memory.cross_allowed is None) == (not options.get("stage_attention_mask"))
+    assert torch.allclose(alone, batch[:1, :, slots], atol=1e-5)

@@ -65,14 +65,19 @@ def test_fps_numpy_loop_matches_the_torch_loop() -> None:
         torch.rand(4, 300, 3, generator=gen),
         grid.expand(2, -1, -1).contiguous(),
         torch.randn(3, 50, 3, generator=gen).double(),
+        torch.rand(1, 300, 3, generator=gen),  # one row: the lone-scene loop
+        grid.clone(),
     ]
     for pts in clouds:
         valid = torch.rand(pts.shape[:2], generator=gen) < 0.7
-        valid[-1] = False  # a row with no valid point
+        if len(pts) > 1:
+            valid[-1] = False  # a row with no valid point
         for m in (1, 16, 80):
             fast = farthest_point_sampling(pts, valid, m)
             torch_loop = pointcloud._fps_torch(*pointcloud._fps_start(pts, valid), m)
             assert fast.dtype == torch.long and torch.equal(fast, torch_loop), (pts.shape, m)
+    lone, none = torch.rand(1, 20, 3, generator=gen), torch.zeros(1, 20, dtype=torch.bool)
+    assert torch.equal(farthest_point_sampling(lone, none, 4), torch.zeros(1, 4, dtype=torch.long))
 
 
 def test_grouping_shapes_regions_and_empty_tokens() -> None:

@@ -204,6 +204,16 @@ def test_label_fit_and_predict_with_the_shipped_model(tmp_path: Path) -> None:
 
     ranker = fit_ranker(policy, labels, RankerConfig(steps=5, val_share=0.5), progress=False)
     assert ranker.tasks == ("grasp",) and ranker.figures["val_scenes"] == 1
+    # two jobs' folders fit as one; a scene in both is refused
+    halves = [tmp_path / "half0", tmp_path / "half1"]
+    for half, file in zip(halves, sorted((labels / "scenes").iterdir()), strict=True):
+        (half / "scenes").mkdir(parents=True)
+        shutil.copy(labels / "labels.json", half / "labels.json")
+        shutil.copy(file, half / "scenes" / file.name)
+    both = fit_ranker(policy, halves, RankerConfig(steps=5, val_share=0.5), progress=False)
+    assert both.figures["scenes"] == 2 and both.figures["labels"] == [str(h) for h in halves]
+    with pytest.raises(InvalidInputError, match=r"as .* does"):
+        fit_ranker(policy, [labels, halves[0]], RankerConfig(steps=5, val_share=0.5), progress=False)
     save_ranker(folder, ranker)
     json.loads((folder / RANKER_CONFIG).read_text())
     loaded = load_policy(folder)

@@ -31,7 +31,9 @@ def register(sub: Any) -> None:
     lab.set_defaults(run=run_label)
     fit = rsub.add_parser("fit", help="fit the head on labelled candidates; writes ranker.json beside the weights")
     fit.add_argument("--checkpoint", required=True, metavar="DIR", help="the model folder that labelled them")
-    fit.add_argument("--labels", required=True, metavar="DIR", help="what `comok ranker label` wrote")
+    fit.add_argument(
+        "--labels", nargs="+", required=True, metavar="DIR", help="what `comok ranker label` wrote (one or more jobs)"
+    )
     fit.add_argument("--steps", type=int, help="optimizer steps (default 3000)")
     fit.add_argument("--seed", type=int, default=0)
     fit.add_argument("--no-progress", action="store_true")

@@ -11,7 +11,8 @@ from torch.nn import functional
 
 
 class Attention(nn.Module):
-    """Multi-head attention; ``allowed`` ``(B, 1 or Lq, Lk)`` bool, True where a query may look.
+    """Multi-head attention; ``allowed`` ``(B, 1 or Lq, Lk)`` bool, True where a query may look,
+    or None where every query may look at every key (then no mask is applied, which is cheaper).
 
     With ``relative_dim`` each (query, key) pair may also carry features ``rel (B, Lq, Lk, F)``
     (where the key lies seen from the query): they add ``W_k rel`` to that pair's key and
@@ -53,7 +54,7 @@ class Attention(nn.Module):
         self,
         x: torch.Tensor,
         memory: torch.Tensor | None,
-        allowed: torch.Tensor,
+        allowed: torch.Tensor | None,
         kv: torch.Tensor | None = None,
         rel: torch.Tensor | None = None,
     ) -> torch.Tensor:
@@ -68,7 +69,8 @@ class Attention(nn.Module):
         d = W // h
         relative = rel is not None and self.rel_k is not None and self.rel_v is not None
         if not relative and self.fused:
-            y = functional.scaled_dot_product_attention(q, kv[0], kv[1], attn_mask=allowed[:, None])
+            mask = None if allowed is None else allowed[:, None]
+            y = functional.scaled_dot_product_attention(q, kv[0], kv[1], attn_mask=mask)
         elif not relative:  # unfused (class docstring)
             y = masked_softmax(q @ kv[0].transpose(-1, -2) / math.sqrt(d), allowed) @ kv[1]
         else:
@@ -85,10 +87,12 @@ class Attention(nn.Module):
         return out
 
 
-def masked_softmax(logits: torch.Tensor, allowed: torch.Tensor) -> torch.Tensor:
+def masked_softmax(logits: torch.Tensor, allowed: torch.Tensor | None) -> torch.Tensor:
     """Attention weights ``(B, heads, Lq, Lk)`` from ``logits``; no weight where ``allowed (B, 1 or
-    Lq, Lk)`` is False."""
-    return torch.softmax(logits.masked_fill(~allowed[:, None], -math.inf), dim=-1)
+    Lq, Lk)`` is False (None: every key)."""
+    if allowed is not None:
+        logits = logits.masked_fill(~allowed[:, None], -math.inf)
+    return torch.softmax(logits, dim=-1)
 
 
 def mlp(width: int, ratio: int) -> nn.Sequential:
@@ -104,7 +108,7 @@ class EncoderLayer(nn.Module):
         self.attn = Attention(width, heads)
         self.mlp = mlp(width, ratio)
 
-    def forward(self, x: torch.Tensor, allowed: torch.Tensor) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, allowed: torch.Tensor | None) -> torch.Tensor:
         y = self.norm1(x)
         x = x + self.attn(y, y, allowed)
         out: torch.Tensor = x + self.mlp(self.norm2(x))
@@ -126,16 +130,17 @@ class DecoderLayer(nn.Module):
     def forward(
         self,
         x: torch.Tensor,
-        self_allowed: torch.Tensor,
+        self_allowed: torch.Tensor | None,
         kv: torch.Tensor,
-        cross_allowed: torch.Tensor,
+        cross_allowed: torch.Tensor | None,
         rel: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """``x (B, N, L, W)``; ``self_allowed (B, 1, L)``; ``kv`` from :meth:`keys_values` of the
-        scene tokens; ``cross_allowed (B, 1 or N * L, T)``; ``rel (B, N * L, T, F)`` or None."""
+        scene tokens; ``cross_allowed (B, 1 or N * L, T)``; ``rel (B, N * L, T, F)`` or None. A mask
+        of None lets every query see every key."""
         B, N, L, W = x.shape
         y = self.norm1(x).flatten(0, 1)
-        allowed = self_allowed[:, None].expand(B, N, 1, L).flatten(0, 1)
+        allowed = None if self_allowed is None else self_allowed[:, None].expand(B, N, 1, L).flatten(0, 1)
         x = x + self.self_attn(y, y, allowed).view(B, N, L, W)
         x = x + self.cross_attn(self.norm2(x).view(B, N * L, W), None, cross_allowed, kv, rel).view(B, N, L, W)
         out: torch.Tensor = x + self.mlp(self.norm3(x))

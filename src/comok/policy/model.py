@@ -106,7 +106,7 @@ class SceneMemory:
 
     tokens: torch.Tensor  # (B, T, W)
     kv: list[torch.Tensor]  # per decoder layer, the projected scene tokens
-    cross_allowed: torch.Tensor  # (B, 1, T) bool, or (B, L, T) with stage attention masks
+    cross_allowed: torch.Tensor | None  # (B, 1, T) bool, or (B, L, T) with stage attention masks; None: all
     pose_context: torch.Tensor  # (B, L, W)
     pose_valid: torch.Tensor  # (B, L) bool
     point_centres: torch.Tensor | None = None  # (B, Tp, 3): the point tokens' centres (relative attention)
@@ -293,7 +293,13 @@ class ComokPolicy(nn.Module):
         text_mask = torch.cat((torch.ones(B, 1, dtype=torch.bool, device=x.points.device), x.stage_mask), dim=1)
         tokens = torch.cat((point_tok, text_tok), dim=1)
         key_mask = torch.cat((point_mask, text_mask), dim=1)
-        allowed = key_mask[:, None, :]
+        # the tokens no scene of the batch has (empty regions, padded stages) are dropped: nothing
+        # attends to them, so nothing changes but the work, and a lone scene (sampling) is left
+        # with no mask to apply
+        kept = None if bool(key_mask.all(0).all()) else key_mask.any(0).nonzero().flatten()
+        if kept is not None:
+            tokens, key_mask = tokens[:, kept], key_mask[:, kept]
+        allowed = None if bool(key_mask.all()) else key_mask[:, None, :]
         for layer in self.encoder:
             tokens = layer(tokens, allowed)
         tokens = self.encoder_norm(tokens)
@@ -310,9 +316,12 @@ class ComokPolicy(nn.Module):
             + self.kind_embed(kinds[:, st])
             + self.stage_text_proj(x.stage_text[:, st])
         )
-        cross = key_mask[:, None, :]
+        cross: torch.Tensor | None = key_mask[:, None, :]
         if cfg.stage_attention_mask:
-            cross = cross & self.stage_allowed(point_tok.shape[1], text_tok.shape[1]).to(cross.device)
+            stage = self.stage_allowed(point_tok.shape[1], text_tok.shape[1]).to(key_mask.device)
+            cross = key_mask[:, None, :] & (stage if kept is None else stage[:, kept])
+        elif allowed is None:
+            cross = None
         kv = [layer.keys_values(tokens) for layer in self.decoder if isinstance(layer, DecoderLayer)]
         shapes = group_shapes(points, grouping) if cfg.relative_attention or cfg.region_shape else None
         regions = None
@@ -331,7 +340,11 @@ class ComokPolicy(nn.Module):
             found = grouping.token_mask[:, tok].reshape(B, cfg.s_max, g)
             memory = replace(memory, moved=moved_objects(points, x.point_mask, x.manipulated, held, held_tok, found))
         if cfg.relative_attention:
+            assert shapes is not None
             centres = torch.gather(points, 1, grouping.centre[..., None].expand(-1, -1, 3))
+            if kept is not None:  # the point tokens kept, as the scene tokens are
+                point_kept = kept[kept < point_tok.shape[1]]
+                centres, shapes = centres[:, point_kept], shapes[:, point_kept]
             memory = replace(memory, point_centres=centres, point_shapes=shapes)
         return memory
 
@@ -448,9 +461,9 @@ class ComokPolicy(nn.Module):
             slots = memory.slots if memory.slots is not None else torch.arange(T.shape[2], device=T.device)
             h = h + self.moved(memory.moved, T, slots)
         cross = memory.cross_allowed
-        if cross.shape[1] > 1:  # per-slot stage masks: repeat for every chain
+        if cross is not None and cross.shape[1] > 1:  # per-slot stage masks: repeat for every chain
             cross = cross.repeat(1, N, 1)
-        self_allowed = memory.pose_valid[:, None, :]
+        self_allowed = None if bool(memory.pose_valid.all()) else memory.pose_valid[:, None, :]
         rel = None if memory.point_centres is None else self.relative_features(memory, T)
         for layer, kv in zip(self.decoder, memory.kv, strict=True):
             h = layer(h, self_allowed, kv, cross, rel)

@@ -85,6 +85,8 @@ def _fps_numpy(
 ) -> np.ndarray:
     """The loop of :func:`farthest_point_sampling` on ``(B, P)`` coordinate rows, the running
     distances ``dist (B, P)`` (updated in place) and the first centres ``current (B,)``: ``(B, m)``."""
+    if x.shape[0] == 1:
+        return _fps_numpy_row(x[0], y[0], z[0], dist[0], int(current[0]), m)[None]
     out = np.empty((x.shape[0], m), dtype=np.int64)
     rows = np.arange(x.shape[0])
     for i in range(m):
@@ -94,6 +96,27 @@ def _fps_numpy(
         d += (z - z[rows, current][:, None]) ** 2
         np.minimum(dist, d, out=dist)
         current = dist.argmax(1)
+    return out
+
+
+def _fps_numpy_row(x: np.ndarray, y: np.ndarray, z: np.ndarray, dist: np.ndarray, current: int, m: int) -> np.ndarray:
+    """:func:`_fps_numpy` of one row ``(P,)`` (a lone scene, as sampling sees): the centre's
+    coordinates as scalars and the distances into two reused buffers, the same arithmetic in the
+    same order, so the same picks, in about half the time (a 1366-point region, 128 centres)."""
+    out = np.empty(m, dtype=np.int64)
+    d, e = np.empty_like(x), np.empty_like(x)
+    for i in range(m):
+        out[i] = current
+        np.subtract(x, x[current], out=d)
+        np.multiply(d, d, out=d)
+        np.subtract(y, y[current], out=e)
+        np.multiply(e, e, out=e)
+        d += e
+        np.subtract(z, z[current], out=e)
+        np.multiply(e, e, out=e)
+        d += e
+        np.minimum(dist, d, out=dist)
+        current = int(dist.argmax())
     return out
 
 

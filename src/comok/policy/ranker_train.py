@@ -161,28 +161,56 @@ def labelled_features(
 
 
 def fit_ranker(
-    policy: LoadedPolicy, labels: str | Path, cfg: RankerConfig | None = None, progress: bool = True
+    policy: LoadedPolicy,
+    labels: str | Path | Sequence[str | Path],
+    cfg: RankerConfig | None = None,
+    progress: bool = True,
 ) -> Ranker:
-    """Fit a ranking head for ``policy`` on the labelled candidates in ``labels`` (module docstring)."""
+    """Fit a ranking head for ``policy`` on the labelled candidates in ``labels``: one folder of
+    ``comok ranker label``, or several (jobs on other data), each holding other scenes (module
+    docstring)."""
     cfg = cfg or RankerConfig()
-    manifest, scenes = read_labels(labels)
+    folders = [labels] if isinstance(labels, (str, Path)) else list(labels)
     digest = weights_digest(policy.path)
-    if manifest["weights_sha256"] != digest:
-        raise InvalidInputError(
-            str(labels), "was labelled with other network weights", "label again with this model (`comok ranker label`)"
-        )
+    scenes: list[tuple[str, int, np.ndarray, np.ndarray]] = []
+    parts: list[torch.Tensor] = []
+    seen: dict[tuple[Any, ...], str] = {}
+    for folder in folders:
+        manifest, found = read_labels(folder)
+        if manifest["weights_sha256"] != digest:
+            raise InvalidInputError(
+                str(folder),
+                "was labelled with other network weights",
+                "label again with this model (`comok ranker label`)",
+            )
+        for task, index, _, _ in found:  # one scene in two folders would sit on both sides of the split
+            key = (tuple(manifest["data"]), manifest["split"], task, index)
+            if key in seen:
+                raise InvalidInputError(
+                    str(folder), f"holds {task} scene {index}, as {seen[key]} does", "fit on folders of other scenes"
+                )
+            seen[key] = str(folder)
+        parts.append(labelled_features(policy, manifest, found, progress, cfg.moved))
+        scenes += found
     if len({s[2].shape[0] for s in scenes}) != 1:
         raise InvalidInputError(
-            str(labels), "scenes hold different candidate counts", "label every scene with one --candidates"
+            ", ".join(map(str, folders)),
+            "scenes hold different candidate counts",
+            "label every scene with one --candidates",
         )
-    features = labelled_features(policy, manifest, scenes, progress, cfg.moved)
+    features = torch.cat(parts)
     ok = torch.from_numpy(np.stack([s[3] for s in scenes]))
     tasks = np.array([s[0] for s in scenes])
     perm = torch.randperm(len(scenes), generator=torch.Generator().manual_seed(cfg.seed))
     n_val = round(cfg.val_share * len(scenes))
     val, train = perm[:n_val], perm[n_val:]
     head = fit_head(features, ok, train, cfg, progress)
-    figures: dict[str, Any] = {"scenes": len(scenes), "train_scenes": len(train), "val_scenes": n_val}
+    figures: dict[str, Any] = {
+        "labels": [str(f) for f in folders],
+        "scenes": len(scenes),
+        "train_scenes": len(train),
+        "val_scenes": n_val,
+    }
     with torch.no_grad():
         logits = head(features)
     for task in sorted(set(tasks.tolist())):

@@ -86,7 +86,7 @@ def real_slots(memory: SceneMemory) -> tuple[torch.Tensor, SceneMemory]:
     """The pose slots real in some scene of the batch ``(L',)`` and the memory restricted to them."""
     slots = memory.pose_valid.any(0).nonzero().flatten()
     cross = memory.cross_allowed
-    if cross.shape[1] > 1:
+    if cross is not None and cross.shape[1] > 1:
         cross = cross[:, slots]
     regions = None if memory.slot_regions is None else memory.slot_regions[:, slots]
     compact = replace(
