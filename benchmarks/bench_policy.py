@@ -14,6 +14,9 @@ Run: ``.venv/bin/python benchmarks/bench_policy.py [--model DIR] [--threads 2] [
   scene encoding, one network call of the reverse process (32 chains) and the ranking pass, so
   that a sampling takes about ``encode + steps * step + ranking`` plus the sampler's own pose
   arithmetic;
+- the default sampling (8 steps, ranked by renoise) again in ``--rounds`` rounds, each after a
+  reading of the machine's speed (below), so that the latency can be read against the speed the
+  machine had in the same seconds;
 - peak memory: the process's peak resident set size [MiB] (``ru_maxrss``);
 - the machine's speed at the time, so that runs on different days can be compared (a shared
   machine's speed varies by a third and more within an hour): the throughput of a matmul shaped
@@ -88,6 +91,7 @@ def main() -> None:
     parser.add_argument("--steps", type=int, nargs="+", default=default_steps, help="sampler steps (each)")
     parser.add_argument("--candidates", type=int, default=32)
     parser.add_argument("--repeats", type=int, default=20)
+    parser.add_argument("--rounds", type=int, default=5, help="rounds of the default sampling, each with a speed reading")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     gen = torch.Generator().manual_seed(0)
@@ -151,6 +155,12 @@ def main() -> None:
             }
         )
     parts = sampling_parts(model, one, args.candidates, args.repeats, gen)
+    default = SamplerConfig(num_candidates=args.candidates, ranking="renoise")
+    rounds = []
+    for _ in range(args.rounds):
+        speed = machine_speed(500)
+        lat = timed_ms(lambda: sample_candidates(model, one, default, gen), args.repeats)
+        rounds.append({**speed, "median_ms": statistics.median(lat), "min_ms": min(lat)})
     commit = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True).stdout.strip()
     results: dict[str, Any] = {
         "machine": platform.machine(),
@@ -164,6 +174,7 @@ def main() -> None:
         "grouping_ms_per_sample": grouping_ms,
         "sampling": sampling,
         "sampling_parts_ms": parts,
+        "sampling_rounds": rounds,
         "machine_speed": {"before": speed_before, "after": machine_speed()},
         "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
     }

@@ -214,6 +214,8 @@ def test_label_fit_and_predict_with_the_shipped_model(tmp_path: Path) -> None:
     assert both.figures["scenes"] == 2 and both.figures["labels"] == [str(h) for h in halves]
     with pytest.raises(InvalidInputError, match=r"as .* does"):
         fit_ranker(policy, [labels, halves[0]], RankerConfig(steps=5, val_share=0.5), progress=False)
+    with pytest.raises(InvalidInputError, match="no labelled scenes of"):
+        fit_ranker(policy, labels, RankerConfig(steps=5), progress=False, tasks=["pour"])
     save_ranker(folder, ranker)
     json.loads((folder / RANKER_CONFIG).read_text())
     loaded = load_policy(folder)

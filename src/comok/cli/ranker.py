@@ -34,6 +34,7 @@ def register(sub: Any) -> None:
     fit.add_argument(
         "--labels", nargs="+", required=True, metavar="DIR", help="what `comok ranker label` wrote (one or more jobs)"
     )
+    fit.add_argument("--tasks", nargs="+", choices=TASK_NAMES, help="fit on these tasks' scenes only (default: all)")
     fit.add_argument("--steps", type=int, help="optimizer steps (default 3000)")
     fit.add_argument("--seed", type=int, default=0)
     fit.add_argument("--no-progress", action="store_true")
@@ -64,7 +65,7 @@ def run_fit(args: argparse.Namespace) -> int:
     cfg = RankerConfig(seed=args.seed)
     if args.steps is not None:
         cfg = dataclasses.replace(cfg, steps=args.steps)
-    ranker = fit_ranker(policy, args.labels, cfg, progress=not args.no_progress)
+    ranker = fit_ranker(policy, args.labels, cfg, progress=not args.no_progress, tasks=args.tasks)
     save_ranker(policy.path, ranker)
     print(json.dumps(ranker.figures, indent=2))
     print(f"ranking head: {policy.path / RANKER_CONFIG} (tasks {', '.join(ranker.tasks)})")

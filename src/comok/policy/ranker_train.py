@@ -165,10 +165,11 @@ def fit_ranker(
     labels: str | Path | Sequence[str | Path],
     cfg: RankerConfig | None = None,
     progress: bool = True,
+    tasks: Sequence[str] | None = None,
 ) -> Ranker:
     """Fit a ranking head for ``policy`` on the labelled candidates in ``labels``: one folder of
     ``comok ranker label``, or several (jobs on other data), each holding other scenes (module
-    docstring)."""
+    docstring); ``tasks``: only those tasks' scenes (default: every task labelled)."""
     cfg = cfg or RankerConfig()
     folders = [labels] if isinstance(labels, (str, Path)) else list(labels)
     digest = weights_digest(policy.path)
@@ -177,6 +178,7 @@ def fit_ranker(
     seen: dict[tuple[Any, ...], str] = {}
     for folder in folders:
         manifest, found = read_labels(folder)
+        found = [scene for scene in found if tasks is None or scene[0] in tasks]
         if manifest["weights_sha256"] != digest:
             raise InvalidInputError(
                 str(folder),
@@ -190,8 +192,13 @@ def fit_ranker(
                     str(folder), f"holds {task} scene {index}, as {seen[key]} does", "fit on folders of other scenes"
                 )
             seen[key] = str(folder)
-        parts.append(labelled_features(policy, manifest, found, progress, cfg.moved))
+        if found:
+            parts.append(labelled_features(policy, manifest, found, progress, cfg.moved))
         scenes += found
+    if not scenes:
+        raise InvalidInputError(
+            ", ".join(map(str, folders)), f"holds no labelled scenes of {list(tasks or [])}", "choose labelled tasks"
+        )
     if len({s[2].shape[0] for s in scenes}) != 1:
         raise InvalidInputError(
             ", ".join(map(str, folders)),
@@ -200,7 +207,7 @@ def fit_ranker(
         )
     features = torch.cat(parts)
     ok = torch.from_numpy(np.stack([s[3] for s in scenes]))
-    tasks = np.array([s[0] for s in scenes])
+    scene_task = np.array([s[0] for s in scenes])
     perm = torch.randperm(len(scenes), generator=torch.Generator().manual_seed(cfg.seed))
     n_val = round(cfg.val_share * len(scenes))
     val, train = perm[:n_val], perm[n_val:]
@@ -213,8 +220,8 @@ def fit_ranker(
     }
     with torch.no_grad():
         logits = head(features)
-    for task in sorted(set(tasks.tolist())):
-        rows = val[torch.from_numpy(tasks[val.numpy()] == task)]
+    for task in sorted(set(scene_task.tolist())):
+        rows = val[torch.from_numpy(scene_task[val.numpy()] == task)]
         if len(rows) == 0:
             continue
         k = min(cfg.top_k, ok.shape[1])
@@ -224,4 +231,4 @@ def fit_ranker(
             f"top{k}_sampler": float(ok[rows, :k].float().mean()),
             f"top{k}_ranker": top_k_success(logits[rows], ok[rows], k),
         }
-    return Ranker(head, tuple(sorted(set(tasks.tolist()))), cfg, digest, figures)
+    return Ranker(head, tuple(sorted(set(scene_task.tolist()))), cfg, digest, figures)
