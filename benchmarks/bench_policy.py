@@ -91,7 +91,9 @@ def main() -> None:
     parser.add_argument("--steps", type=int, nargs="+", default=default_steps, help="sampler steps (each)")
     parser.add_argument("--candidates", type=int, default=32)
     parser.add_argument("--repeats", type=int, default=20)
-    parser.add_argument("--rounds", type=int, default=5, help="rounds of the default sampling, each with a speed reading")
+    parser.add_argument(
+        "--rounds", type=int, default=5, help="rounds of the default sampling, each after a speed reading"
+    )
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     gen = torch.Generator().manual_seed(0)
