@@ -81,8 +81,7 @@ class CloudIndex:
             self.trees = []
             for b in range(points.shape[0]):
                 keep = np.flatnonzero(ok_all[b])
-                # an unbalanced tree (sliding midpoint) builds in two thirds of the time and answers as fast
-                self.trees.append((kd_tree(p_all[b, keep], balanced_tree=False) if len(keep) else None, keep))
+                self.trees.append((kd_tree(p_all[b, keep]) if len(keep) else None, keep))
 
     def nearest_within(self, queries: torch.Tensor, k: int, radius: float) -> tuple[torch.Tensor, torch.Tensor]:
         """Indices ``(B, Q, k)`` into the points of the ``k`` valid points nearest to each of
