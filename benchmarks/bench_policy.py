@@ -157,11 +157,11 @@ def main() -> None:
             }
         )
     parts = sampling_parts(model, one, args.candidates, args.repeats, gen)
-    default = SamplerConfig(num_candidates=args.candidates, ranking="renoise")
+    renoise = SamplerConfig(num_candidates=args.candidates, ranking="renoise")  # the default steps
     rounds = []
     for _ in range(args.rounds):
         speed = machine_speed(500)
-        lat = timed_ms(lambda: sample_candidates(model, one, default, gen), args.repeats)
+        lat = timed_ms(lambda: sample_candidates(model, one, renoise, gen), args.repeats)
         rounds.append({**speed, "median_ms": statistics.median(lat), "min_ms": min(lat)})
     commit = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True).stdout.strip()
     results: dict[str, Any] = {

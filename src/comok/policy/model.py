@@ -316,12 +316,10 @@ class ComokPolicy(nn.Module):
             + self.kind_embed(kinds[:, st])
             + self.stage_text_proj(x.stage_text[:, st])
         )
-        cross: torch.Tensor | None = key_mask[:, None, :]
+        cross = allowed  # the keys every slot may see, or None for all
         if cfg.stage_attention_mask:
             stage = self.stage_allowed(point_tok.shape[1], text_tok.shape[1]).to(key_mask.device)
             cross = key_mask[:, None, :] & (stage if kept is None else stage[:, kept])
-        elif allowed is None:
-            cross = None
         kv = [layer.keys_values(tokens) for layer in self.decoder if isinstance(layer, DecoderLayer)]
         shapes = group_shapes(points, grouping) if cfg.relative_attention or cfg.region_shape else None
         regions = None

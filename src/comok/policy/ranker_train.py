@@ -178,13 +178,13 @@ def fit_ranker(
     seen: dict[tuple[Any, ...], str] = {}
     for folder in folders:
         manifest, found = read_labels(folder)
-        found = [scene for scene in found if tasks is None or scene[0] in tasks]
         if manifest["weights_sha256"] != digest:
             raise InvalidInputError(
                 str(folder),
                 "was labelled with other network weights",
                 "label again with this model (`comok ranker label`)",
             )
+        found = [scene for scene in found if tasks is None or scene[0] in tasks]
         for task, index, _, _ in found:  # one scene in two folders would sit on both sides of the split
             key = (tuple(manifest["data"]), manifest["split"], task, index)
             if key in seen:
