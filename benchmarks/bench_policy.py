@@ -6,17 +6,20 @@ Run: ``.venv/bin/python benchmarks/bench_policy.py [--model DIR] [--threads 2] [
   batch shaped like real data (``--batch`` scenes of 4096 points, a mug-on-rack layout, 4 noise
   draws each); the token grouping, done by the data workers, is timed separately per sample;
 - sampling latency [ms]: encode the scene once, then 32 candidates of a 2-stage chain (gripper
-  stage with 2 frames, object stage with 3) through ``--steps`` reverse steps (default: the
-  sampler's default, 8, and 12) plus the ranking pass (all its levels in one call), and the
-  default step count ranked by the last step instead (no ranking pass,
-  :mod:`comok.policy.sampler`); median, 90th percentile and minimum over ``--repeats``;
+  stage with 2 frames, object stage with 3) through the reverse steps, ranked. First the default
+  sampling of a mug-on-rack scene (8 steps, ``ranking="auto"``: the model's ranking head for that
+  task, which reads the last step's states, else the renoise pass); then ``--steps`` reverse steps
+  (default: the sampler's default, 8, and 12) plus the renoise ranking pass (all its levels in one
+  call), what a task without a head costs; and the default step count ranked by the last step
+  (no ranking pass, :mod:`comok.policy.sampler`); median, 90th percentile and minimum over
+  ``--repeats``;
 - where a sampling's time goes [ms], each part timed alone (medians over ``--repeats``): the
-  scene encoding, one network call of the reverse process (32 chains) and the ranking pass, so
-  that a sampling takes about ``encode + steps * step + ranking`` plus the sampler's own pose
-  arithmetic;
-- the default sampling (8 steps, ranked by renoise) again in ``--rounds`` rounds, each after a
-  reading of the machine's speed (below), so that the latency can be read against the speed the
-  machine had in the same seconds;
+  scene encoding, one network call of the reverse process (32 chains), the renoise ranking pass
+  and the ranking head given the last step's states, so that a sampling takes about ``encode +
+  steps * step + ranking`` (or ``+ head``) plus the sampler's own pose arithmetic;
+- the default sampling again in ``--rounds`` rounds, each after a reading of the machine's speed
+  (below), so that the latency can be read against the speed the machine had in the same
+  seconds;
 - peak memory: the process's peak resident set size [MiB] (``ru_maxrss``);
 - the machine's speed at the time, so that runs on different days can be compared (a shared
   machine's speed varies by a third and more within an hour): the throughput of a matmul shaped
@@ -49,10 +52,13 @@ from comok.policy.diffusion import NoiseSchedule, sample_prior
 from comok.policy.model import ComokPolicy, PolicyInputs
 from comok.policy.objective import denoising_loss
 from comok.policy.pointcloud import make_grouping
+from comok.policy.ranker import LastStep, Ranker, read_level
 from comok.policy.sampler import SamplerConfig, ranking_score, real_slots, sample_candidates
 
 RESULTS = Path(__file__).parent / "results" / "policy.json"
 DEFAULT_MODEL = Path(__file__).parents[1] / "src" / "comok" / "policy" / "default"
+TASK = "mug_on_rack"
+"""The task of the benchmark's scene (its layout is a mug-on-rack chain)."""
 
 
 def synthetic_inputs(B: int, P: int, cfg: PolicyConfig, gen: torch.Generator) -> PolicyInputs:
@@ -138,30 +144,34 @@ def main() -> None:
     sampling = []
     # every step count ranked by renoise, and the default step count ranked by the last step and,
     # when the model has a ranking head, by the head (as a scene of the head's first task)
-    runs = [(steps, "renoise") for steps in args.steps] + [(SamplerConfig.steps, "last_step")]
-    runs += [(SamplerConfig.steps, "learned")] if ranker is not None else []
-    tasks = [ranker.tasks[0]] if ranker is not None else None
+    # the default sampling of a mug-on-rack scene, every step count ranked by renoise, and the
+    # default step count ranked by the last step
+    head = None if ranker is None else ranker.head_of(TASK)
+    by_head = head is not None and head.cfg.read_steps == SamplerConfig.steps  # no ranking call
+    runs = [(SamplerConfig.steps, "auto")]
+    runs += [(steps, "renoise") for steps in args.steps] + [(SamplerConfig.steps, "last_step")]
     for steps, ranking in runs:
         sampler = SamplerConfig(num_candidates=args.candidates, steps=steps, ranking=ranking)
-        lat = sorted(timed_ms(lambda c=sampler: sample_candidates(model, one, c, gen, ranker, tasks), args.repeats))
-        extra = 1 if ranking == "learned" or (ranking == "renoise" and sampler.rank_levels) else 0  # the ranking's call
+        lat = sorted(timed_ms(lambda c=sampler: sample_candidates(model, one, c, gen, ranker, [TASK]), args.repeats))
+        renoised = ranking == "renoise" or (ranking == "auto" and not by_head)
         sampling.append(
             {
                 "candidates": args.candidates,
                 "steps": steps,
-                "ranking": ranking,
-                "network_calls": steps + extra + 1,  # + the encoder
+                "ranking": ranking + (" (head)" if ranking == "auto" and by_head else ""),
+                "task": TASK,
+                "network_calls": steps + int(renoised and bool(sampler.rank_levels)) + 1,  # + the encoder
                 "median_ms": statistics.median(lat),
                 "p90_ms": lat[int(0.9 * (len(lat) - 1))],
                 "min_ms": lat[0],  # what the machine gives when nothing else slows it
             }
         )
-    parts = sampling_parts(model, one, args.candidates, args.repeats, gen)
-    renoise = SamplerConfig(num_candidates=args.candidates, ranking="renoise")  # the default steps
+    parts = sampling_parts(model, ranker, one, args.candidates, args.repeats, gen)
+    default = SamplerConfig(num_candidates=args.candidates)
     rounds = []
     for _ in range(args.rounds):
         speed = machine_speed(500)
-        lat = timed_ms(lambda: sample_candidates(model, one, renoise, gen), args.repeats)
+        lat = timed_ms(lambda: sample_candidates(model, one, default, gen, ranker, [TASK]), args.repeats)
         rounds.append({**speed, "median_ms": statistics.median(lat), "min_ms": min(lat)})
     commit = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True).stdout.strip()
     results: dict[str, Any] = {
@@ -205,18 +215,24 @@ def machine_speed(repeats: int = 2000) -> dict[str, float]:
 
 @torch.inference_mode()
 def sampling_parts(
-    model: ComokPolicy, one: PolicyInputs, candidates: int, repeats: int, gen: torch.Generator
+    model: ComokPolicy, ranker: Ranker | None, one: PolicyInputs, candidates: int, repeats: int, gen: torch.Generator
 ) -> dict[str, float]:
-    """Median [ms] of the encoding, one reverse-process network call and the ranking pass."""
+    """Median [ms] of the encoding, one reverse-process network call, the renoise ranking pass
+    and, with a head for the benchmark's task, the head given the last step's states."""
     schedule = NoiseSchedule.for_policy(model.cfg)
-    slots, compact = real_slots(model.encode(one))
+    slots, compact = real_slots(model.encode(one, moved=ranker is not None and ranker.moved))
     T = sample_prior((1, candidates, len(slots)), schedule, gen)
     s = torch.full((1, candidates), 0.1)
-    parts = {
+    parts: dict[str, Callable[[], object]] = {
         "encode": lambda: model.encode(one),
         "step": lambda: model.estimate(compact, T, s),
         "ranking": lambda: ranking_score(model, compact, T, schedule, SamplerConfig().rank_levels, gen),
     }
+    head = None if ranker is None else ranker.head_of(TASK)
+    if ranker is not None and head is not None:
+        level = read_level(model, head.cfg.read_steps)
+        last = LastStep(level, model.estimate_states(compact, T, torch.full((1, candidates), level))[1])
+        parts["head"] = lambda: ranker.scores(model, compact, T, [TASK], last)
     return {name: statistics.median(timed_ms(fn, repeats)) for name, fn in parts.items()}
 
 

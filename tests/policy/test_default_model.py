@@ -42,11 +42,14 @@ def test_shipped_model_loads_and_samples() -> None:
     assert torch.allclose(R.transpose(-1, -2) @ R, torch.eye(3).expand_as(R), atol=1e-4)
 
 
-def test_the_shipped_model_carries_its_ranking_head() -> None:
-    """The shipped folder's ranking head loads beside its weights (its digest matches) and ranks
-    the two tasks it was fit on, reading the held object."""
+def test_the_shipped_model_carries_its_ranking_heads() -> None:
+    """The shipped folder's ranking heads load beside its weights (their digest matches), one for
+    grasp and placement and one for mug on rack, each reading the held object and ranking its
+    held-back scenes' candidates better than the sampler's order."""
     policy = load_default_policy()
     assert policy.ranker is not None
-    assert policy.ranker.tasks == ("grasp", "stable_placement") and policy.ranker.cfg.moved
-    figures = policy.ranker.figures
-    assert figures["grasp"]["top6_ranker"] > figures["grasp"]["top6_sampler"]
+    assert [h.tasks for h in policy.ranker.heads] == [("grasp", "stable_placement"), ("mug_on_rack",)]
+    for head in policy.ranker.heads:
+        assert head.cfg.moved
+        for task in head.tasks:
+            assert head.figures[task]["top6_ranker"] > head.figures[task]["top6_sampler"]

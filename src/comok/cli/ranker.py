@@ -29,12 +29,21 @@ def register(sub: Any) -> None:
     lab.add_argument("--out", required=True, metavar="DIR", help="labels folder (jobs on other tasks may share it)")
     lab.add_argument("--no-progress", action="store_true")
     lab.set_defaults(run=run_label)
-    fit = rsub.add_parser("fit", help="fit the head on labelled candidates; writes ranker.json beside the weights")
+    fit = rsub.add_parser(
+        "fit",
+        help="fit a head on labelled candidates of some tasks; writes ranker.json beside the weights, "
+        "keeping the heads of other tasks",
+    )
     fit.add_argument("--checkpoint", required=True, metavar="DIR", help="the model folder that labelled them")
     fit.add_argument(
         "--labels", nargs="+", required=True, metavar="DIR", help="what `comok ranker label` wrote (one or more jobs)"
     )
-    fit.add_argument("--tasks", nargs="+", choices=TASK_NAMES, help="fit on these tasks' scenes only (default: all)")
+    fit.add_argument(
+        "--tasks",
+        nargs="+",
+        choices=TASK_NAMES,
+        help="fit one head on these tasks' scenes (default: every task labelled)",
+    )
     fit.add_argument("--steps", type=int, help="optimizer steps (default 3000)")
     fit.add_argument("--seed", type=int, default=0)
     fit.add_argument("--no-progress", action="store_true")
@@ -58,15 +67,32 @@ def run_fit(args: argparse.Namespace) -> int:
     import dataclasses
 
     from comok.policy.checkpoint import load_policy
-    from comok.policy.ranker import RANKER_CONFIG, RankerConfig, save_ranker
+    from comok.policy.ranker import (
+        RANKER_CONFIG,
+        Ranker,
+        RankerConfig,
+        RankerError,
+        load_ranker,
+        save_ranker,
+        weights_digest,
+    )
     from comok.policy.ranker_train import fit_ranker
 
-    policy = load_policy(args.checkpoint)
+    policy = load_policy(args.checkpoint, ranker=False)
+    try:
+        ranker = load_ranker(policy.path, policy.model) or Ranker([], weights_digest(policy.path))
+    except RankerError as exc:  # a stale head is replaced, not a reason to stop
+        print(f"replacing the model's ranking heads: {exc}")
+        ranker = Ranker([], weights_digest(policy.path))
     cfg = RankerConfig(seed=args.seed)
     if args.steps is not None:
         cfg = dataclasses.replace(cfg, steps=args.steps)
-    ranker = fit_ranker(policy, args.labels, cfg, progress=not args.no_progress, tasks=args.tasks)
+    head = fit_ranker(policy, args.labels, cfg, progress=not args.no_progress, tasks=args.tasks)
+    ranker, replaced = ranker.with_head(head)
     save_ranker(policy.path, ranker)
-    print(json.dumps(ranker.figures, indent=2))
-    print(f"ranking head: {policy.path / RANKER_CONFIG} (tasks {', '.join(ranker.tasks)})")
+    print(json.dumps(head.figures, indent=2))
+    for tasks in replaced:
+        print(f"replaced the head of {', '.join(tasks)}")
+    heads = "; ".join(", ".join(h.tasks) for h in ranker.heads)
+    print(f"ranking heads: {policy.path / RANKER_CONFIG} ({heads})")
     return 0

@@ -128,8 +128,9 @@ def load_weights(module: torch.nn.Module, path: Path) -> None:
         raise CheckpointError(f"{path}: tensor shapes do not match the config ({exc})") from exc
 
 
-def load_policy(folder: str | os.PathLike[str]) -> LoadedPolicy:
-    """Load a model folder, a training checkpoint, or a run folder (its ``model/``)."""
+def load_policy(folder: str | os.PathLike[str], ranker: bool = True) -> LoadedPolicy:
+    """Load a model folder, a training checkpoint, or a run folder (its ``model/``); ``ranker``:
+    also its ranking heads (:mod:`comok.policy.ranker`), if it has them."""
     path = Path(folder)
     if (path / "model" / CONFIG).is_file():  # a run folder: its latest EMA model
         path = path / "model"
@@ -145,7 +146,7 @@ def load_policy(folder: str | os.PathLike[str]) -> LoadedPolicy:
         texts = TextCache.load(path / TEXTS)
     except (SafetensorError, OSError, ComokError) as exc:
         raise CheckpointError(f"{path / TEXTS}: unreadable ({exc})") from exc
-    return LoadedPolicy(model, texts, config, path, load_ranker(path, model))
+    return LoadedPolicy(model, texts, config, path, load_ranker(path, model) if ranker else None)
 
 
 DEFAULT_MODEL = Path(__file__).parent / "default"

@@ -406,7 +406,16 @@ class ComokPolicy(nn.Module):
         ``T (+) denormalise(denoise(T, s))`` (:func:`comok.policy.diffusion.apply_tangent`), with
         the clean rotation taken as estimated instead of through ``exp(log(R^T R0_hat))``, which
         gives the same rotation up to rounding. What the sampler steps from."""
-        f_t, R0 = self.outputs(memory, self.into_seen(memory, T), s)
+        return self.estimate_states(memory, T, s)[0]
+
+    def estimate_states(
+        self, memory: SceneMemory, T: torch.Tensor, s: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """:meth:`estimate` and the pose states ``(B, N, L, width)`` it read them from
+        (:meth:`pose_states`), which the ranking head reads at the sampler's last step."""
+        T_seen = self.into_seen(memory, T)
+        h = self.pose_states(memory, T_seen, s)
+        f_t, R0 = self.read_out(T_seen, s, h)
         sigma_t = self.schedule.sigmas(s)[0][..., None, None].to(T.dtype)
         if memory.canonical is not None:  # back into the world: R_c of the step and of the rotation
             Rc = memory.canonical[:, None, None]
@@ -414,7 +423,7 @@ class ComokPolicy(nn.Module):
         T0 = T.clone()
         T0[..., :3, 3] = T[..., :3, 3] + sigma_t * f_t
         T0[..., :3, :3] = R0
-        return T0
+        return T0, h
 
     def into_seen(self, memory: SceneMemory, T: torch.Tensor) -> torch.Tensor:
         """World poses ``T (B, N, L, 4, 4)`` in the frame the network sees the scene in, ``R_c^T T``."""
@@ -431,7 +440,10 @@ class ComokPolicy(nn.Module):
     def outputs(self, memory: SceneMemory, T: torch.Tensor, s: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """The network on poses ``T`` seen in the scene's frame: :func:`clean_estimate`'s
         normalised translation step ``(B, N, L, 3)`` and clean rotations ``(B, N, L, 3, 3)``."""
-        h = self.pose_states(memory, T, s)
+        return self.read_out(T, s, self.pose_states(memory, T, s))
+
+    def read_out(self, T: torch.Tensor, s: torch.Tensor, h: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """:meth:`outputs` from the pose states ``h`` of poses ``T`` (seen in the scene's frame)."""
         raw = self.out(h)
         body = None if self.out_body is None else self.out_body(h)
         sigma_r = self.schedule.sigmas(s)[1]

@@ -10,10 +10,12 @@ on where it left off and two jobs on different tasks may share ``OUT``. ``OUT/la
 the data folders, split, sampler, seed and the weights digest of the model that sampled them.
 
 Fitting (:func:`fit_ranker`): the frozen network's features of every labelled candidate
-(:func:`comok.policy.ranker.candidate_features`), a seeded share ``val_share`` of the scenes held
-back, the head fit on the rest (:func:`comok.policy.ranker.fit_head`); the figures on the held-back
-scenes (top-k success by the head against the sampler's order, and the mean over all candidates)
-go into ``ranker.json``.
+(:func:`comok.policy.ranker.candidate_features`, the candidate re-noised at the head's level with
+noise seeded by the config's seed), a seeded share ``val_share`` of the scenes held back, one head
+fit on the rest (:func:`comok.policy.ranker.fit_head`); the figures on the held-back scenes (top-k
+success by the head against the sampler's order, and the mean over all candidates) go into
+``ranker.json`` beside the head. ``comok ranker fit`` adds the head to those the model folder has
+for other tasks.
 """
 
 from __future__ import annotations
@@ -35,7 +37,7 @@ from comok.policy.checkpoint import LoadedPolicy
 from comok.policy.evaluate import eval_dataset, execute, task_indices
 from comok.policy.objective import inputs_from_batch
 from comok.policy.predict import chains_of_batch
-from comok.policy.ranker import Ranker, RankerConfig, candidate_features, fit_head, top_k_success, weights_digest
+from comok.policy.ranker import Head, RankerConfig, candidate_features, fit_head, top_k_success, weights_digest
 from comok.policy.sampler import SamplerConfig, sample_candidates
 
 LABELS, SCENES = "labels.json", "scenes"
@@ -146,17 +148,19 @@ def labelled_features(
     manifest: dict[str, Any],
     scenes: Sequence[tuple[str, int, Any, Any]],
     progress: bool,
-    moved: bool = True,
+    cfg: RankerConfig,
+    generator: torch.Generator,
 ) -> torch.Tensor:
-    """The features ``(S, N, F)`` of every labelled candidate (equal ``N`` across scenes; with the
-    held objects' summary when ``moved``)."""
+    """The features ``(S, N, F)`` of every labelled candidate (equal ``N`` across scenes) for a
+    head of config ``cfg``, the re-noising drawn from ``generator``."""
     from tqdm import tqdm
 
     dataset, _ = eval_dataset(policy, manifest["data"], manifest["split"])
     out = []
     for _, i, tokens, _ in tqdm(scenes, desc="ranker features", disable=not progress):
-        memory = policy.model.encode(inputs_from_batch(collate([dataset[i]]), policy.texts), moved)
-        out.append(candidate_features(policy.model, memory, torch.from_numpy(tokens)[None], moved)[0])
+        memory = policy.model.encode(inputs_from_batch(collate([dataset[i]]), policy.texts), cfg.moved)
+        T = torch.from_numpy(tokens)[None]
+        out.append(candidate_features(policy.model, memory, T, cfg, generator=generator)[0])
     return torch.stack(out)
 
 
@@ -166,11 +170,12 @@ def fit_ranker(
     cfg: RankerConfig | None = None,
     progress: bool = True,
     tasks: Sequence[str] | None = None,
-) -> Ranker:
-    """Fit a ranking head for ``policy`` on the labelled candidates in ``labels``: one folder of
+) -> Head:
+    """Fit one ranking head for ``policy`` on the labelled candidates in ``labels``: one folder of
     ``comok ranker label``, or several (jobs on other data), each holding other scenes (module
     docstring); ``tasks``: only those tasks' scenes (default: every task labelled)."""
     cfg = cfg or RankerConfig()
+    generator = torch.Generator().manual_seed(cfg.seed)
     folders = [labels] if isinstance(labels, (str, Path)) else list(labels)
     digest = weights_digest(policy.path)
     scenes: list[tuple[str, int, np.ndarray, np.ndarray]] = []
@@ -193,7 +198,7 @@ def fit_ranker(
                 )
             seen[key] = str(folder)
         if found:
-            parts.append(labelled_features(policy, manifest, found, progress, cfg.moved))
+            parts.append(labelled_features(policy, manifest, found, progress, cfg, generator))
         scenes += found
     if not scenes:
         raise InvalidInputError(
@@ -231,4 +236,4 @@ def fit_ranker(
             f"top{k}_sampler": float(ok[rows, :k].float().mean()),
             f"top{k}_ranker": top_k_success(logits[rows], ok[rows], k),
         }
-    return Ranker(head, tuple(sorted(set(scene_task.tolist()))), cfg, digest, figures)
+    return Head(head, tuple(sorted(set(scene_task.tolist()))), cfg, figures)

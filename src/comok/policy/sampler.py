@@ -22,10 +22,11 @@ its fringe. Two ways to get it (``SamplerConfig.ranking``):
 On the shipped model's held-out scenes the two order the candidates about equally well, but with
 the arm ``"last_step"`` lost grasp episodes (``docs/policy.md``, "The math").
 
-Both measure closeness to a mode, not success. ``"learned"`` ranks by the policy's ranking head
+Both measure closeness to a mode, not success. ``"learned"`` ranks by the policy's ranking heads
 instead (:mod:`comok.policy.ranker`: the predicted chance that the candidate succeeds when
-executed), which needs a head fit on the scene's task; ``"auto"`` (default) takes it for the
-scenes whose task the head knows and ``"renoise"`` for the others.
+executed), which needs a head fit on the scene's task; it reads the states of the last step, so
+at the step count its head was fit for it costs no network call of its own. ``"auto"``
+(default) takes the heads for the scenes whose task one knows and ``"renoise"`` for the others.
 """
 
 from __future__ import annotations
@@ -38,7 +39,7 @@ import torch
 from comok.errors import InvalidInputError
 from comok.policy.diffusion import NoiseSchedule, add_noise, normalise, sample, tangent_between
 from comok.policy.model import ComokPolicy, PolicyInputs, SceneMemory
-from comok.policy.ranker import Ranker
+from comok.policy.ranker import LastStep, Ranker
 
 RANKINGS = ("auto", "learned", "renoise", "last_step")
 """The ranking scores of :class:`SamplerConfig` (module docstring)."""
@@ -116,29 +117,32 @@ def sample_candidates(
     learned = learned_rows(cfg.ranking, ranker, tasks, inputs.points.shape[0])
     model.eval()
     schedule = NoiseSchedule.for_policy(model.cfg)
-    memory = model.encode(inputs, moved=ranker is not None and ranker.cfg.moved and bool(learned.any()))
+    memory = model.encode(inputs, moved=ranker is not None and ranker.moved and bool(learned.any()))
     B, L = memory.pose_valid.shape
     slots, compact = real_slots(memory)
     N = cfg.num_candidates
 
-    calls: list[tuple[torch.Tensor, torch.Tensor, torch.Tensor]] = []  # (T, s, T0) of the last two steps
+    calls: list[tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]] = []  # (T, s, T0, h), last two steps
 
     def estimate(T: torch.Tensor, s: torch.Tensor) -> torch.Tensor:
-        T0 = model.estimate(compact, T, s[..., 0])
-        calls[:] = [*calls[-1:], (T, s, T0)]
+        T0, h = model.estimate_states(compact, T, s[..., 0])
+        calls[:] = [*calls[-1:], (T, s, T0, h)]
         return T0
 
     T_real = sample(estimate, (B, N, len(slots)), schedule, cfg.steps, cfg.eta, generator)
     if cfg.ranking == "last_step":
-        (_, _, T0_before), (T_last, s_last, T0_last) = calls
+        (_, _, T0_before, _), (T_last, s_last, T0_last, _) = calls
         score = last_step_score(compact, T_last, s_last, T0_last, T0_before, schedule)
     elif learned.all():
         score = torch.zeros(B, N)
     else:
         score = ranking_score(model, compact, T_real, schedule, cfg.rank_levels, generator)
     if learned.any():
-        assert ranker is not None
-        score = torch.where(learned[:, None], ranker.scores(model, compact, T_real), score)
+        assert ranker is not None and tasks is not None
+        _, s_last, _, h_last = calls[-1]
+        last = LastStep(float(s_last[0, 0, 0]), h_last)
+        head_score = ranker.scores(model, compact, T_real, list(tasks), last, generator)
+        score = torch.where(learned[:, None], head_score, score)
     T = torch.eye(4).expand(B, N, L, 4, 4).clone()
     T[:, :, slots] = T_real
     padded = ~memory.pose_valid[:, None, :, None, None]  # slots real in another scene of the batch
