@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import copy
+import dataclasses
 import json
 import shutil
 from pathlib import Path
@@ -266,10 +268,10 @@ def test_the_sampler_ranks_by_the_heads_where_they_know_the_task() -> None:
 
 
 @pytest.mark.slow
-def test_label_fit_and_predict_with_the_shipped_model(tmp_path: Path) -> None:
+def test_label_fit_and_predict_with_the_shipped_model(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     """End to end on two generated training grasp scenes: label the first, then the one after
-    it, then both (which labels nothing more), fit, load with the model, and the sampler ranks by
-    the head."""
+    it, then both (which labels nothing more), fit, refit with the CLI beside another task's head,
+    load with the model, and the sampler ranks by the head."""
     from comok.cli.main import main
     from comok.data.loader import collate
     from comok.policy.checkpoint import DEFAULT_MODEL
@@ -307,8 +309,15 @@ def test_label_fit_and_predict_with_the_shipped_model(tmp_path: Path) -> None:
         fit_ranker(policy, [labels, halves[0]], RankerConfig(steps=5, val_share=0.5), progress=False)
     with pytest.raises(InvalidInputError, match="no labelled scenes of"):
         fit_ranker(policy, labels, RankerConfig(steps=5), progress=False, tasks=["pour"])
+    pour_head = dataclasses.replace(head, net=copy.deepcopy(head.net), tasks=("pour",))
+    save_ranker(folder, Ranker([head, pour_head], weights_digest(folder)))
+    # `comok ranker fit` refits the grasp head and keeps the other task's
+    assert main(["ranker", "fit", "--checkpoint", str(folder), "--labels", str(labels), "--steps", "5",
+                 "--no-progress"]) == 0  # fmt: skip
+    assert "replaced the head of grasp" in capsys.readouterr().out
+    saved = json.loads((folder / RANKER_CONFIG).read_text())
+    assert [h["tasks"] for h in saved["heads"]] == [["pour"], ["grasp"]]
     save_ranker(folder, Ranker([head], weights_digest(folder)))
-    json.loads((folder / RANKER_CONFIG).read_text())
     loaded = load_policy(folder)
     assert loaded.ranker is not None and loaded.ranker.tasks == ("grasp",)
     dataset, _ = eval_dataset(loaded, [data], "train")
