@@ -44,11 +44,11 @@ def test_shipped_model_loads_and_samples() -> None:
 
 def test_the_shipped_model_carries_its_ranking_heads() -> None:
     """The shipped folder's ranking heads load beside its weights (their digest matches), one for
-    grasp and placement and one for mug on rack, each reading the held object and ranking its
+    grasp and placement, one for mug on rack and one for pour, each reading the held object and ranking its
     held-back scenes' candidates better than the sampler's order."""
     policy = load_default_policy()
     assert policy.ranker is not None
-    assert [h.tasks for h in policy.ranker.heads] == [("grasp", "stable_placement"), ("mug_on_rack",)]
+    assert [h.tasks for h in policy.ranker.heads] == [("grasp", "stable_placement"), ("mug_on_rack",), ("pour",)]
     for head in policy.ranker.heads:
         assert head.cfg.moved
         for task in head.tasks:
