@@ -142,8 +142,6 @@ def main() -> None:
     model.eval()
     one = synthetic_inputs(1, P, cfg, gen)
     sampling = []
-    # every step count ranked by renoise, and the default step count ranked by the last step and,
-    # when the model has a ranking head, by the head (as a scene of the head's first task)
     # the default sampling of a mug-on-rack scene, every step count ranked by renoise, and the
     # default step count ranked by the last step
     head = None if ranker is None else ranker.head_of(TASK)

@@ -258,6 +258,10 @@ def test_the_sampler_ranks_by_the_heads_where_they_know_the_task() -> None:
         return pose_states(*args)
 
     model.pose_states = counting  # type: ignore[method-assign]
+    at_its_steps = SamplerConfig(num_candidates=5, steps=steps, ranking="learned")
+    sample_candidates(model, x.index(slice(0, 1)), at_its_steps, None, ranker, ["grasp"])
+    assert calls == steps  # the reverse steps' calls alone: the head reads the last one's states
+    calls = 0
     learned = SamplerConfig(num_candidates=5, steps=steps + 1, ranking="learned")
     _, other_steps = sample_candidates(model, x.index(slice(0, 1)), learned, None, ranker, ["grasp"])
     assert calls == steps + 2 and bool(torch.isfinite(other_steps).all())  # the head's states read once more

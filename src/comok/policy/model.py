@@ -117,6 +117,12 @@ class SceneMemory:
     moved: MovedObjects | None = None  # each stage's object anchors and the cloud without it (moved_object)
     slots: torch.Tensor | None = None  # (L',) the layout slots the poses stand for; None: all L
 
+    def layout_slots(self) -> torch.Tensor:
+        """``(L',)``: the layout slot of each pose this memory's poses fill (all ``L`` when not compacted)."""
+        if self.slots is not None:
+            return self.slots
+        return torch.arange(self.pose_valid.shape[1], device=self.pose_valid.device)
+
 
 def pose_valid(
     cfg: PolicyConfig, stage_mask: torch.Tensor, frame_mask: torch.Tensor, is_gripper: torch.Tensor
@@ -468,8 +474,7 @@ class ComokPolicy(nn.Module):
             h = h + self.patch(memory.cloud, T)
         if self.moved is not None:
             assert memory.moved is not None
-            slots = memory.slots if memory.slots is not None else torch.arange(T.shape[2], device=T.device)
-            h = h + self.moved(memory.moved, T, slots)
+            h = h + self.moved(memory.moved, T, memory.layout_slots())
         cross = memory.cross_allowed
         if cross is not None and cross.shape[1] > 1:  # per-slot stage masks: repeat for every chain
             cross = cross.repeat(1, N, 1)

@@ -214,8 +214,8 @@ def read_states(
     noise is drawn for the whole layout and taken at ``memory``'s slots, so a candidate gets the
     same noise in the full layout and in the sampler's compacted one."""
     B, N = T.shape[:2]
-    slots = memory.slots if memory.slots is not None else torch.arange(T.shape[2])
-    n = torch.randn(B, N, model.cfg.num_pose_tokens, 6, generator=generator, dtype=T.dtype)[:, :, slots]
+    n = torch.randn(B, N, model.cfg.num_pose_tokens, 6, generator=generator, dtype=T.dtype)
+    n = n[:, :, memory.layout_slots()]
     s = torch.full(T.shape[:2], level, dtype=T.dtype)
     noisy, _ = add_noise(T, s[..., None].expand(T.shape[:3]), model.schedule, n=n)
     return model.pose_states(memory, model.into_seen(memory, noisy), s)
@@ -238,7 +238,7 @@ def candidate_features(
         h = last.states
     else:
         h = read_states(model, memory, T, level, generator)
-    slots = memory.slots if memory.slots is not None else torch.arange(T.shape[2])
+    slots = memory.layout_slots()
     stage = model.slot_stage[slots]  # (L',)
     parts = []
     for st in range(model.cfg.s_max):
