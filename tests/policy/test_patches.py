@@ -133,14 +133,45 @@ def test_tree_and_dense_neighbours_agree() -> None:
 def test_moments_of_a_patch() -> None:
     """Nearest point, distance, share in reach, mean and second moment of one anchor's patch, in
     units of the reach; an anchor with no point in reach reads the nearest at 0 and distance 1."""
-    anchors = torch.tensor([[0.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
-    local = torch.tensor([[[0.0, 0.05, 0.0], [0.1, 0.0, 0.0], [0.5, 0.5, 0.5]], [[0.0, 3.0, 0.0]] * 3])
-    mask = torch.tensor([[True, True, False], [False, False, False]])
-    m = patch_moments(local, mask, anchors, 0.1)  # (2, 14)
-    assert torch.allclose(m[0, :3], torch.tensor([0.0, 0.5, 0.0]))
+    anchors = torch.tensor([[0.0, 0.0, 0.0], [0.0, 1.0, 0.0]])  # the second anchor 1 m away: nothing in reach
+    gen = torch.Generator().manual_seed(4)
+    T = se3.random_se3(translation_std=0.5, generator=gen)
+    local = torch.tensor([[0.0, 0.05, 0.0], [0.09, 0.0, 0.0], [0.5, 0.5, 0.5]])  # the third out of reach
+    points = (T[:3, 3] + local @ T[:3, :3].T)[None]
+    m = patch_moments(CloudIndex(points, torch.ones(1, 3, dtype=torch.bool)), one_pose(T), anchors, 3, 0.1)
+    m = m[0, 0, 0]  # (2, 14)
+    assert torch.allclose(m[0, :3], torch.tensor([0.0, 0.5, 0.0]), atol=1e-5)
     assert torch.isclose(m[0, 3], torch.tensor(0.5))
     assert torch.isclose(m[0, 4], torch.tensor(2 / 3))
-    assert torch.allclose(m[0, 5:8], torch.tensor([0.5, 0.25, 0.0]))
-    # upper triangle (xx, xy, xz, yy, yz, zz) of the mean u u^T of (0, 0.5, 0) and (1, 0, 0)
-    assert torch.allclose(m[0, 8:], torch.tensor([0.5, 0.0, 0.0, 0.125, 0.0, 0.0]))
+    assert torch.allclose(m[0, 5:8], torch.tensor([0.45, 0.25, 0.0]), atol=1e-5)
+    # upper triangle (xx, xy, xz, yy, yz, zz) of the mean u u^T of (0, 0.5, 0) and (0.9, 0, 0)
+    assert torch.allclose(m[0, 8:], torch.tensor([0.405, 0.0, 0.0, 0.125, 0.0, 0.0]), atol=1e-5)
     assert torch.equal(m[1], torch.tensor([0.0, 0.0, 0.0, 1.0] + [0.0] * 10))
+
+
+def reference_moments(local: torch.Tensor, mask: torch.Tensor, anchors: torch.Tensor, offset: float) -> torch.Tensor:
+    """The moments of the module docstring, elementwise from each point's ``u``."""
+    u = (local - anchors[:, None, :]) / offset
+    w = mask.to(u.dtype)[..., None]
+    n = w.sum(-2)
+    nearest = u[..., 0, :] * mask[..., :1]
+    dist = torch.where(mask[..., :1], nearest.norm(dim=-1, keepdim=True), torch.ones_like(n))
+    x, y, z = u.unbind(-1)
+    upper = torch.stack((x * x, x * y, x * z, y * y, y * z, z * z), dim=-1)
+    means = (torch.cat((u, upper), dim=-1) * w).sum(-2) / n.clamp(min=1.0)
+    return torch.cat((nearest, dist, n / mask.shape[-1], means), dim=-1)
+
+
+@pytest.mark.parametrize("tree", [True, False])
+def test_moments_match_the_elementwise_definition(tree: bool) -> None:
+    """The matrix-product moments equal those computed point by point from the gathered patches
+    (:func:`gather_patches`), for many poses over a cloud with invalid points, on both look-up paths."""
+    gen = torch.Generator().manual_seed(5)
+    points = 0.2 * torch.randn(2, 600, 3, generator=gen, dtype=torch.float64)
+    valid = torch.rand(2, 600, generator=gen) > 0.2
+    T = se3.random_se3(2, 5, 3, translation_std=0.15, generator=gen, dtype=torch.float64)
+    cloud = CloudIndex(points, valid, tree=tree)
+    got = patch_moments(cloud, T, ANCHOR_POINTS, 8, OFFSET)
+    want = reference_moments(*gather_patches(cloud, T, ANCHOR_POINTS, 8, OFFSET), ANCHOR_POINTS, OFFSET)
+    assert 0.1 < float(want[..., 4].mean()) < 0.9  # partly filled patches, so the sums are exercised
+    assert torch.allclose(got, want, atol=1e-10)

@@ -17,7 +17,15 @@ from __future__ import annotations
 
 import torch
 
-from comok.geometry.so3 import angle_sq_and_safe, hat, random_rotation, rodrigues_coefficients, rotation_angle, so3_log
+from comok.geometry.so3 import (
+    angle_sq_and_safe,
+    exp_coefficients,
+    hat,
+    random_rotation,
+    rodrigues_coefficients,
+    rotation_angle,
+    so3_log,
+)
 
 __all__ = [
     "apply_transform",
@@ -59,7 +67,7 @@ def log(T: torch.Tensor) -> torch.Tensor:
     omega = so3_log(T[..., :3, :3])
     t = T[..., :3, 3]
     t2, small, theta = angle_sq_and_safe(omega)
-    a, b, _ = rodrigues_coefficients(omega)
+    a, b = exp_coefficients(omega)
     d_series = 1 / 12 + t2 * (1 / 720 + t2 * (1 / 30240 + t2 / 1209600))
     d_direct = (1 - a / (2 * b)) / (theta * theta)
     d = torch.where(small, d_series, d_direct)

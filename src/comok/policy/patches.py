@@ -81,7 +81,19 @@ class CloudIndex:
             self.trees = []
             for b in range(points.shape[0]):
                 keep = np.flatnonzero(ok_all[b])
-                self.trees.append((kd_tree(p_all[b, keep]) if len(keep) else None, keep))
+                # split at box midpoints instead of medians, nodes not shrunk: half the build time, queries as fast
+                tree = kd_tree(p_all[b, keep], balanced_tree=False, compact_nodes=False) if len(keep) else None
+                self.trees.append((tree, keep))
+
+    @functools.cached_property
+    def homogeneous(self) -> torch.Tensor:
+        """``(B, P + 1, 4)``: the points as ``[p, 1]``, then a zero row (index ``P``), which
+        :func:`patch_moments` reads for the neighbours out of reach."""
+        B, P, _ = self.points.shape
+        out = self.points.new_zeros(B, P + 1, 4)
+        out[:, :P, :3] = self.points
+        out[:, :P, 3] = 1.0
+        return out
 
     def nearest_within(self, queries: torch.Tensor, k: int, radius: float) -> tuple[torch.Tensor, torch.Tensor]:
         """Indices ``(B, Q, k)`` into the points of the ``k`` valid points nearest to each of
@@ -132,21 +144,43 @@ def gather_patches(
     return local, within.reshape(B, N, L, A, k)
 
 
-def patch_moments(local: torch.Tensor, mask: torch.Tensor, anchors: torch.Tensor, offset: float) -> torch.Tensor:
-    """``(..., A, k, 3)``, ``(..., A, k)`` -> ``(..., A, MOMENTS)``: the ``"moments"`` encoder's numbers
-    (module docstring). Points come nearest first, so the nearest in reach is the first."""
-    u = (local - anchors[:, None, :]) / offset
-    w = mask.to(u.dtype)[..., None]  # (..., A, k, 1)
-    n = w.sum(-2)  # (..., A, 1)
-    in_reach = mask[..., :1]  # (..., A, 1): the nearest is in reach
-    nearest = u[..., 0, :] * in_reach
-    dist = torch.where(in_reach, nearest.norm(dim=-1, keepdim=True), torch.ones_like(n))
-    per = n.clamp(min=1.0)  # an empty patch's sums are 0, and stay 0
-    # u and the upper triangle of u u^T (xx, xy, xz, yy, yz, zz, from slices: cheaper than an
-    # index) side by side, so both means are one weighted sum
-    upper = (u * u[..., :1], u[..., 1:] * u[..., 1:2], u[..., 2:] * u[..., 2:])
-    means = (torch.cat((u, *upper), dim=-1) * w).sum(-2) / per  # (..., A, 9)
-    return torch.cat((nearest, dist, n / mask.shape[-1], means), dim=-1)
+MOMENT_ENTRIES = (12, 13, 14, 0, 1, 2, 5, 6, 10)
+"""Where :func:`patch_moments` finds the sums it reads in the flattened ``4 x 4`` moment matrix
+``[[sum u u^T, sum u], [sum u^T, n]]``: ``sum u`` (row 3), then the upper triangle of ``sum u u^T``
+(xx, xy, xz, yy, yz, zz)."""
+
+
+def patch_moments(cloud: CloudIndex, T: torch.Tensor, anchors: torch.Tensor, k: int, offset: float) -> torch.Tensor:
+    """The ``"moments"`` encoder's numbers ``(B, N, L, A, MOMENTS)`` of poses ``T (B, N, L, 4, 4)``
+    (module docstring): per anchor ``a_i`` (``anchors (A, 3)``, in the pose's frame) the ``k``
+    points nearest to its world position ``t + R a_i`` (:meth:`CloudIndex.nearest_within`) within
+    ``offset``, as ``u = (R^T (p - t) - a_i) / offset``.
+
+    Computed with matrix products, which on a CPU cost a fraction of elementwise operations on
+    ``(..., 3)`` tensors: each point enters homogeneous, ``[p, 1]`` (a point out of reach as the
+    zero row :attr:`CloudIndex.homogeneous` ends with), and ``[u, 1] = [p, 1] G`` with ``G =
+    [[R, 0], [-(t^T R + a_i^T), offset]] / offset``; then one product ``U^T U`` per anchor holds
+    every sum, ``[[sum u u^T, sum u], [sum u^T, n]]`` over the points in reach."""
+    B, N, L = T.shape[:3]
+    A = anchors.shape[0]
+    P = cloud.points.shape[1]
+    R, t = T[..., :3, :3], T[..., :3, 3]
+    world = t[..., None, :] + (R @ anchors.T).transpose(-1, -2)  # (B, N, L, A, 3)
+    k = min(k, P)
+    idx, within = cloud.nearest_within(world.reshape(B, N * L * A, 3), k, offset)  # (B, Q, k)
+    idx = torch.where(within, idx, P)  # out of reach: the zero row
+    p1 = torch.gather(cloud.homogeneous, 1, idx.reshape(B, -1, 1).expand(-1, -1, 4))  # (B, Q k, 4)
+    G = T.new_zeros(B, N, L, A, 4, 4)
+    G[..., :3, :3] = (R / offset)[..., None, :, :]
+    G[..., 3, :3] = -((t[..., None, :] @ R) + anchors) / offset
+    G[..., 3, 3] = 1.0
+    U = p1.view(-1, k, 4) @ G.view(-1, 4, 4)  # (B N L A, k, 4): [u, 1] nearest first, zero rows out of reach
+    sums = (U.transpose(-1, -2) @ U).flatten(-2)  # (B N L A, 16)
+    n = sums[:, 15:]
+    nearest, reach = U[:, 0, :3], U[:, 0, 3:]  # the nearest is in reach, or no point is
+    dist = torch.where(reach > 0, nearest.norm(dim=-1, keepdim=True), 1.0)
+    means = sums[:, MOMENT_ENTRIES] / n.clamp(min=1.0)  # an empty patch's sums are 0, and stay 0
+    return torch.cat((nearest, dist, n / k, means), dim=-1).view(B, N, L, A, MOMENTS)
 
 
 class PosePatchEncoder(nn.Module):
@@ -171,11 +205,11 @@ class PosePatchEncoder(nn.Module):
         nn.init.zeros_(self.out.bias)
 
     def forward(self, cloud: CloudIndex, T: torch.Tensor) -> torch.Tensor:
-        local, mask = gather_patches(cloud, T, self.anchors, self.points, self.offset)
         if self.moments_in is not None:
-            feats = self.moments_in(patch_moments(local, mask, self.anchors, self.offset).flatten(-2))
+            feats = self.moments_in(patch_moments(cloud, T, self.anchors, self.points, self.offset).flatten(-2))
         else:
             assert self.point_net is not None
+            local, mask = gather_patches(cloud, T, self.anchors, self.points, self.offset)
             A = mask.shape[-2]
             code = torch.eye(A, dtype=local.dtype, device=local.device)[:, None, :].expand(*local.shape[:-1], A)
             per_point = self.point_net(torch.cat((local / self.offset, code), dim=-1))
