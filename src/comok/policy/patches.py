@@ -82,8 +82,8 @@ class CloudIndex:
             for b in range(points.shape[0]):
                 keep = np.flatnonzero(ok_all[b])
                 # split at box midpoints instead of medians, nodes not shrunk: half the build time, queries as fast
-                tree = kd_tree(p_all[b, keep], balanced_tree=False, compact_nodes=False) if len(keep) else None
-                self.trees.append((tree, keep))
+                built = kd_tree(p_all[b, keep], balanced_tree=False, compact_nodes=False) if len(keep) else None
+                self.trees.append((built, keep))
 
     @functools.cached_property
     def homogeneous(self) -> torch.Tensor:
