@@ -14,9 +14,10 @@ Run: ``.venv/bin/python benchmarks/bench_policy.py [--model DIR] [--threads 2] [
   (no ranking pass, :mod:`comok.policy.sampler`); median, 90th percentile and minimum over
   ``--repeats``;
 - where a sampling's time goes [ms], each part timed alone (medians over ``--repeats``): the
-  scene encoding, one network call of the reverse process (32 chains), the renoise ranking pass
-  and the ranking head given the last step's states, so that a sampling takes about ``encode +
-  steps * step + ranking`` (or ``+ head``) plus the sampler's own pose arithmetic;
+  scene encoding (with the held objects when the model has ranking heads, as the sampler does),
+  one network call of the reverse process (32 chains), the renoise ranking pass and the ranking
+  head given the last step's states, so that a sampling takes about ``encode + steps * step +
+  ranking`` (or ``+ head``) plus the sampler's own pose arithmetic;
 - the default sampling again in ``--rounds`` rounds, each after a reading of the machine's speed
   (below), so that the latency can be read against the speed the machine had in the same
   seconds;
@@ -218,11 +219,12 @@ def sampling_parts(
     """Median [ms] of the encoding, one reverse-process network call, the renoise ranking pass
     and, with a head for the benchmark's task, the head given the last step's states."""
     schedule = NoiseSchedule.for_policy(model.cfg)
-    slots, compact = real_slots(model.encode(one, moved=ranker is not None and ranker.moved))
+    moved = ranker is not None and ranker.moved  # the sampler encodes the held objects for the heads
+    slots, compact = real_slots(model.encode(one, moved=moved))
     T = sample_prior((1, candidates, len(slots)), schedule, gen)
     s = torch.full((1, candidates), 0.1)
     parts: dict[str, Callable[[], object]] = {
-        "encode": lambda: model.encode(one),
+        "encode": lambda: model.encode(one, moved=moved),
         "step": lambda: model.estimate(compact, T, s),
         "ranking": lambda: ranking_score(model, compact, T, schedule, SamplerConfig().rank_levels, gen),
     }

@@ -53,6 +53,7 @@ from comok.policy.pointcloud import (
     region_shapes,
     shape_entries,
 )
+from comok.policy.tracing import DecoderTraces
 
 
 @dataclass
@@ -277,6 +278,7 @@ class ComokPolicy(nn.Module):
             self.out_body = nn.Linear(W, 6)
             nn.init.zeros_(self.out_body.weight)
             nn.init.zeros_(self.out_body.bias)
+        self.traces = DecoderTraces()  # the decoder stack traced for repeated inference calls (tracing module)
         slots = torch.arange(cfg.num_pose_tokens)
         self.register_buffer("slot_stage", slots // (1 + cfg.k_max), persistent=False)
         self.register_buffer("slot_index", slots % (1 + cfg.k_max), persistent=False)
@@ -480,6 +482,10 @@ class ComokPolicy(nn.Module):
             cross = cross.repeat(1, N, 1)
         self_allowed = None if bool(memory.pose_valid.all()) else memory.pose_valid[:, None, :]
         rel = None if memory.point_centres is None else self.relative_features(memory, T)
+        if rel is None:
+            traced = self.traces.run(self.decoder, self.out_norm, h, memory.kv, self_allowed, cross)
+            if traced is not None:
+                return traced
         for layer, kv in zip(self.decoder, memory.kv, strict=True):
             h = layer(h, self_allowed, kv, cross, rel)
         states: torch.Tensor = self.out_norm(h)
