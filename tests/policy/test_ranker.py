@@ -250,14 +250,14 @@ def test_the_sampler_ranks_by_the_heads_where_they_know_the_task() -> None:
     assert not torch.allclose(score[0], renoise[0])
 
     calls = 0
-    pose_states = model.pose_states
+    pose_pass = model.pose_pass  # every network pass goes through it
 
     def counting(*args):  # type: ignore[no-untyped-def]
         nonlocal calls
         calls += 1
-        return pose_states(*args)
+        return pose_pass(*args)
 
-    model.pose_states = counting  # type: ignore[method-assign]
+    model.pose_pass = counting  # type: ignore[method-assign]
     at_its_steps = SamplerConfig(num_candidates=5, steps=steps, ranking="learned")
     sample_candidates(model, x.index(slice(0, 1)), at_its_steps, None, ranker, ["grasp"])
     assert calls == steps  # the reverse steps' calls alone: the head reads the last one's states

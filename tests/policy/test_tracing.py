@@ -1,4 +1,4 @@
-"""The traced decoder stack: bitwise the eager layers' output, made only for warm inference calls,
+"""The traced pose network: bitwise the eager network's output, made only for warm inference calls,
 and never used with weights it was not traced with."""
 
 from __future__ import annotations
@@ -30,20 +30,26 @@ def states(m: ComokPolicy, x: PolicyInputs, T: torch.Tensor, s: torch.Tensor) ->
 
 @pytest.mark.parametrize("batch", [1, 2])
 @pytest.mark.parametrize("stage_mask", [False, True])  # True: the cross-attention mask is traced too
-def test_traced_stack_is_bitwise_the_eager_one(batch: int, stage_mask: bool) -> None:
+def test_traced_network_is_bitwise_the_eager_one(batch: int, stage_mask: bool) -> None:
+    """The pose states, and a reverse step's clean estimate with them, traced and eager."""
     m, x = fresh(replace(TINY, stage_attention_mask=stage_mask)), random_inputs(batch)
     T, s = poses()
     T, s = T[:batch], s[:batch]
     with torch.inference_mode():
+        memory = m.encode(x)
         tracing.ENABLED = False
         try:
             eager = states(m, x, T, s)
+            eager_step = m.estimate_states(memory, T, s)
         finally:
             tracing.ENABLED = True
         outs = [states(m, x, T, s) for _ in range(tracing.WARMUP + 2)]
-    assert len(m.traces.traces) == 1
+        steps = [m.estimate_states(memory, T, s) for _ in range(tracing.WARMUP + 2)]
+    assert len(m.traces.traces) == 2  # the states alone, and with the read-out
     for out in outs:
         assert torch.equal(out, eager)
+    for T0, h in steps:
+        assert torch.equal(T0, eager_step[0]) and torch.equal(h, eager_step[1])
 
 
 def test_no_trace_before_warm_up_nor_with_gradients_or_in_training() -> None:

@@ -53,7 +53,7 @@ from comok.policy.pointcloud import (
     region_shapes,
     shape_entries,
 )
-from comok.policy.tracing import DecoderTraces
+from comok.policy.tracing import NetworkTraces
 
 
 @dataclass
@@ -278,7 +278,7 @@ class ComokPolicy(nn.Module):
             self.out_body = nn.Linear(W, 6)
             nn.init.zeros_(self.out_body.weight)
             nn.init.zeros_(self.out_body.bias)
-        self.traces = DecoderTraces()  # the decoder stack traced for repeated inference calls (tracing module)
+        self.traces = NetworkTraces()  # the pose network traced for repeated inference calls (tracing module)
         slots = torch.arange(cfg.num_pose_tokens)
         self.register_buffer("slot_stage", slots // (1 + cfg.k_max), persistent=False)
         self.register_buffer("slot_index", slots % (1 + cfg.k_max), persistent=False)
@@ -422,8 +422,7 @@ class ComokPolicy(nn.Module):
         """:meth:`estimate` and the pose states ``(B, N, L, width)`` it read them from
         (:meth:`pose_states`), which the ranking head reads at the sampler's last step."""
         T_seen = self.into_seen(memory, T)
-        h = self.pose_states(memory, T_seen, s)
-        f_t, R0 = self.read_out(T_seen, s, h)
+        h, f_t, R0 = self.states_and_outputs(memory, T_seen, s)
         sigma_t = self.schedule.sigmas(s)[0][..., None, None].to(T.dtype)
         if memory.canonical is not None:  # back into the world: R_c of the step and of the rotation
             Rc = memory.canonical[:, None, None]
@@ -448,7 +447,8 @@ class ComokPolicy(nn.Module):
     def outputs(self, memory: SceneMemory, T: torch.Tensor, s: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """The network on poses ``T`` seen in the scene's frame: :func:`clean_estimate`'s
         normalised translation step ``(B, N, L, 3)`` and clean rotations ``(B, N, L, 3, 3)``."""
-        return self.read_out(T, s, self.pose_states(memory, T, s))
+        _, f_t, R0 = self.states_and_outputs(memory, T, s)
+        return f_t, R0
 
     def read_out(self, T: torch.Tensor, s: torch.Tensor, h: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """:meth:`outputs` from the pose states ``h`` of poses ``T`` (seen in the scene's frame)."""
@@ -460,33 +460,80 @@ class ComokPolicy(nn.Module):
     def pose_states(self, memory: SceneMemory, T: torch.Tensor, s: torch.Tensor) -> torch.Tensor:
         """The pose tokens' last states ``(B, N, L, width)`` (normalised) for poses ``T`` seen in
         the scene's frame at levels ``s (B, N)``: what the output heads read."""
+        return self.pose_pass(memory, T, s, False)[0]
+
+    def states_and_outputs(
+        self, memory: SceneMemory, T: torch.Tensor, s: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """:meth:`pose_states` and :meth:`read_out` of them, in one pass."""
+        h, f_t, R0 = self.pose_pass(memory, T, s, True)
+        assert f_t is not None and R0 is not None
+        return h, f_t, R0
+
+    def pose_pass(
+        self, memory: SceneMemory, T: torch.Tensor, s: torch.Tensor, read_out: bool
+    ) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor | None]:
+        """:meth:`pose_states` and, with ``read_out``, :meth:`read_out`'s outputs. The look-ups in
+        the cloud run here, the network in :meth:`pose_network`, traced where the sampler calls
+        it often (:mod:`comok.policy.tracing`)."""
         N = T.shape[1]
-        level = torch.log(s) / math.log(self.cfg.s_min)  # 1 at s_min, 0 at s = 1
-        h = (
-            self.pose_in(pose_features(T))
-            + self.level_in(fourier_features(level[..., None], self.cfg.fourier_bands))[:, :, None]
-            + memory.pose_context[:, None]
-        )
-        if self.pose_position is not None:
-            h = h + self.pose_position(fourier_features(T[..., :3, 3], self.cfg.fourier_bands))
+        region = None
         if self.region_in is not None:
-            h = h + self.region_in(self.region_features(memory, T))
+            region = self.region_features(memory, T)
+        patch = None
         if self.patch is not None:
             assert memory.cloud is not None
-            h = h + self.patch(memory.cloud, T)
+            patch = self.patch.inputs(memory.cloud, T)
+        extra = None
         if self.moved is not None:
             assert memory.moved is not None
-            h = h + self.moved(memory.moved, T, memory.layout_slots())
+            extra = self.moved(memory.moved, T, memory.layout_slots())
         cross = memory.cross_allowed
         if cross is not None and cross.shape[1] > 1:  # per-slot stage masks: repeat for every chain
             cross = cross.repeat(1, N, 1)
         self_allowed = None if bool(memory.pose_valid.all()) else memory.pose_valid[:, None, :]
         rel = None if memory.point_centres is None else self.relative_features(memory, T)
-        if rel is None:
-            traced = self.traces.run(self.decoder, self.out_norm, h, memory.kv, self_allowed, cross)
+        if rel is None:  # the pair features are not traced
+            args = (T, s, memory.pose_context, patch, region, extra, self_allowed, cross, *memory.kv)
+            traced = self.traces.run(self, args, read_out)
             if traced is not None:
                 return traced
-        for layer, kv in zip(self.decoder, memory.kv, strict=True):
-            h = layer(h, self_allowed, kv, cross, rel)
+        h = self.pose_network(T, s, memory.pose_context, patch, region, extra, self_allowed, cross, *memory.kv, rel=rel)
+        return (h, *self.read_out(T, s, h)) if read_out else (h, None, None)
+
+    def pose_network(
+        self,
+        T: torch.Tensor,
+        s: torch.Tensor,
+        context: torch.Tensor,
+        patch: torch.Tensor | None,
+        region: torch.Tensor | None,
+        extra: torch.Tensor | None,
+        self_allowed: torch.Tensor | None,
+        cross_allowed: torch.Tensor | None,
+        *kv: torch.Tensor,
+        rel: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        """:meth:`pose_states` from what it looked up: poses ``T (B, N, L, 4, 4)`` (scene's frame)
+        at levels ``s (B, N)``, the slots' context ``(B, L, W)``, the patches' inputs
+        (:meth:`PosePatchEncoder.inputs`), the region features, a term added as it is (the
+        moved objects'), the attention masks, each decoder layer's keys and values and the pair
+        features; None for what the model does not read."""
+        level = torch.log(s) / math.log(self.cfg.s_min)  # 1 at s_min, 0 at s = 1
+        h = (
+            self.pose_in(pose_features(T))
+            + self.level_in(fourier_features(level[..., None], self.cfg.fourier_bands))[:, :, None]
+            + context[:, None]
+        )
+        if self.pose_position is not None:
+            h = h + self.pose_position(fourier_features(T[..., :3, 3], self.cfg.fourier_bands))
+        if self.region_in is not None and region is not None:
+            h = h + self.region_in(region)
+        if self.patch is not None and patch is not None:
+            h = h + self.patch.project(patch)
+        if extra is not None:
+            h = h + extra
+        for layer, layer_kv in zip(self.decoder, kv, strict=True):
+            h = layer(h, self_allowed, layer_kv, cross_allowed, rel)
         states: torch.Tensor = self.out_norm(h)
         return states

@@ -205,17 +205,25 @@ class PosePatchEncoder(nn.Module):
         nn.init.zeros_(self.out.bias)
 
     def forward(self, cloud: CloudIndex, T: torch.Tensor) -> torch.Tensor:
+        return self.project(self.inputs(cloud, T))
+
+    def inputs(self, cloud: CloudIndex, T: torch.Tensor) -> torch.Tensor:
+        """``(B, N, L, F)``: what the patches give before the learned projection (the moments,
+        or the PointNet's per-anchor maxima), the part that looks points up in ``cloud``."""
         if self.moments_in is not None:
-            feats = self.moments_in(patch_moments(cloud, T, self.anchors, self.points, self.offset).flatten(-2))
-        else:
-            assert self.point_net is not None
-            local, mask = gather_patches(cloud, T, self.anchors, self.points, self.offset)
-            A = mask.shape[-2]
-            code = torch.eye(A, dtype=local.dtype, device=local.device)[:, None, :].expand(*local.shape[:-1], A)
-            per_point = self.point_net(torch.cat((local / self.offset, code), dim=-1))
-            # max over an anchor's points; the GELU output is > -0.17, so a masked point (-1) never
-            # wins over a real one, and an anchor with no point within reach reads zero
-            per_anchor = per_point.masked_fill(~mask[..., None], -1.0).amax(dim=-2)
-            feats = torch.where(mask.any(-1, keepdim=True), per_anchor, torch.zeros_like(per_anchor)).flatten(-2)
+            return patch_moments(cloud, T, self.anchors, self.points, self.offset).flatten(-2)
+        assert self.point_net is not None
+        local, mask = gather_patches(cloud, T, self.anchors, self.points, self.offset)
+        A = mask.shape[-2]
+        code = torch.eye(A, dtype=local.dtype, device=local.device)[:, None, :].expand(*local.shape[:-1], A)
+        per_point = self.point_net(torch.cat((local / self.offset, code), dim=-1))
+        # max over an anchor's points; the GELU output is > -0.17, so a masked point (-1) never
+        # wins over a real one, and an anchor with no point within reach reads zero
+        per_anchor = per_point.masked_fill(~mask[..., None], -1.0).amax(dim=-2)
+        return torch.where(mask.any(-1, keepdim=True), per_anchor, torch.zeros_like(per_anchor)).flatten(-2)
+
+    def project(self, inputs: torch.Tensor) -> torch.Tensor:
+        """:meth:`inputs` ``(B, N, L, F)`` -> the pose-token term ``(B, N, L, W)``."""
+        feats = inputs if self.moments_in is None else self.moments_in(inputs)
         out: torch.Tensor = self.out(feats)
         return out
