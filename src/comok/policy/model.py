@@ -480,10 +480,11 @@ class ComokPolicy(nn.Module):
         region = None
         if self.region_in is not None:
             region = self.region_features(memory, T)
-        patch = None
+        points_h = patch_idx = patch_within = None
         if self.patch is not None:
             assert memory.cloud is not None
-            patch = self.patch.inputs(memory.cloud, T)
+            points_h = memory.cloud.homogeneous
+            patch_idx, patch_within = self.patch.lookup(memory.cloud, T)
         extra = None
         if self.moved is not None:
             assert memory.moved is not None
@@ -493,12 +494,12 @@ class ComokPolicy(nn.Module):
             cross = cross.repeat(1, N, 1)
         self_allowed = None if bool(memory.pose_valid.all()) else memory.pose_valid[:, None, :]
         rel = None if memory.point_centres is None else self.relative_features(memory, T)
+        args = (T, s, memory.pose_context, points_h, patch_idx, patch_within, region, extra, self_allowed, cross)
         if rel is None:  # the pair features are not traced
-            args = (T, s, memory.pose_context, patch, region, extra, self_allowed, cross, *memory.kv)
-            traced = self.traces.run(self, args, read_out)
+            traced = self.traces.run(self, (*args, *memory.kv), read_out)
             if traced is not None:
                 return traced
-        h = self.pose_network(T, s, memory.pose_context, patch, region, extra, self_allowed, cross, *memory.kv, rel=rel)
+        h = self.pose_network(*args, *memory.kv, rel=rel)
         return (h, *self.read_out(T, s, h)) if read_out else (h, None, None)
 
     def pose_network(
@@ -506,7 +507,9 @@ class ComokPolicy(nn.Module):
         T: torch.Tensor,
         s: torch.Tensor,
         context: torch.Tensor,
-        patch: torch.Tensor | None,
+        points_h: torch.Tensor | None,
+        patch_idx: torch.Tensor | None,
+        patch_within: torch.Tensor | None,
         region: torch.Tensor | None,
         extra: torch.Tensor | None,
         self_allowed: torch.Tensor | None,
@@ -515,8 +518,9 @@ class ComokPolicy(nn.Module):
         rel: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """:meth:`pose_states` from what it looked up: poses ``T (B, N, L, 4, 4)`` (scene's frame)
-        at levels ``s (B, N)``, the slots' context ``(B, L, W)``, the patches' inputs
-        (:meth:`PosePatchEncoder.inputs`), the region features, a term added as it is (the
+        at levels ``s (B, N)``, the slots' context ``(B, L, W)``, the cloud's points as
+        :attr:`CloudIndex.homogeneous` and the patches' neighbours in it
+        (:meth:`PosePatchEncoder.lookup`), the region features, a term added as it is (the
         moved objects'), the attention masks, each decoder layer's keys and values and the pair
         features; None for what the model does not read."""
         level = torch.log(s) / math.log(self.cfg.s_min)  # 1 at s_min, 0 at s = 1
@@ -529,8 +533,8 @@ class ComokPolicy(nn.Module):
             h = h + self.pose_position(fourier_features(T[..., :3, 3], self.cfg.fourier_bands))
         if self.region_in is not None and region is not None:
             h = h + self.region_in(region)
-        if self.patch is not None and patch is not None:
-            h = h + self.patch.project(patch)
+        if self.patch is not None and points_h is not None and patch_idx is not None and patch_within is not None:
+            h = h + self.patch.project(self.patch.inputs(points_h, patch_idx, patch_within, T))
         if extra is not None:
             h = h + extra
         for layer, layer_kv in zip(self.decoder, kv, strict=True):

@@ -121,6 +121,22 @@ class CloudIndex:
         return torch.from_numpy(picks), torch.from_numpy(found)
 
 
+def anchor_lookup(
+    cloud: CloudIndex, T: torch.Tensor, anchors: torch.Tensor, k: int, radius: float
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The ``k`` valid points nearest to each anchor's world position ``t + R a_i``, nearest
+    first: indices ``(B, Q, k)`` into :attr:`CloudIndex.homogeneous` (``P``, its zero row, where
+    the point lies farther than ``radius``) and which are within it ``(B, Q, k)``; ``Q = N L A``
+    for poses ``T (B, N, L, 4, 4)`` and ``anchors (A, 3)`` in the pose's frame. The part of a
+    patch that searches the cloud (a k-d tree on the CPU)."""
+    B = T.shape[0]
+    P = cloud.points.shape[1]
+    R, t = T[..., :3, :3], T[..., :3, 3]
+    world = t[..., None, :] + (R @ anchors.T).transpose(-1, -2)  # (B, N, L, A, 3)
+    idx, within = cloud.nearest_within(world.reshape(B, -1, 3), min(k, P), radius)
+    return torch.where(within, idx, P), within
+
+
 def gather_patches(
     cloud: CloudIndex, T: torch.Tensor, anchors: torch.Tensor, k: int, radius: float
 ) -> tuple[torch.Tensor, torch.Tensor]:
@@ -133,15 +149,20 @@ def gather_patches(
     Returns:
         ``local (B, N, L, A, k, 3)``: ``R^T (p - t)``; ``mask (B, N, L, A, k)`` bool.
     """
+    return local_patches(cloud.homogeneous, *anchor_lookup(cloud, T, anchors, k, radius), T)
+
+
+def local_patches(
+    points_h: torch.Tensor, idx: torch.Tensor, within: torch.Tensor, T: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """:func:`gather_patches` from :func:`anchor_lookup`'s ``idx`` and ``within`` into
+    ``points_h`` (:attr:`CloudIndex.homogeneous`)."""
     B, N, L = T.shape[:3]
-    A = anchors.shape[0]
+    k = idx.shape[-1]
     R, t = T[..., :3, :3], T[..., :3, 3]
-    world = t[..., None, :] + torch.einsum("bnlij,aj->bnlai", R, anchors)  # (B, N, L, A, 3)
-    k = min(k, cloud.points.shape[1])
-    idx, within = cloud.nearest_within(world.reshape(B, N * L * A, 3), k, radius)  # (B, Q, k)
-    picked = torch.gather(cloud.points, 1, idx.reshape(B, -1)[..., None].expand(-1, -1, 3))
-    local = torch.einsum("bnlji,bnlakj->bnlaki", R, picked.reshape(B, N, L, A, k, 3) - t[..., None, None, :])
-    return local, within.reshape(B, N, L, A, k)
+    picked = torch.gather(points_h, 1, idx.reshape(B, -1, 1).expand(-1, -1, 4))[..., :3]
+    local = (picked.reshape(B, N, L, -1, 3) - t[..., None, :]) @ R  # rows (p - t)^T R = (R^T (p - t))^T
+    return local.view(B, N, L, -1, k, 3), within.view(B, N, L, -1, k)
 
 
 MOMENT_ENTRIES = (12, 13, 14, 0, 1, 2, 5, 6, 10)
@@ -153,23 +174,28 @@ MOMENT_ENTRIES = (12, 13, 14, 0, 1, 2, 5, 6, 10)
 def patch_moments(cloud: CloudIndex, T: torch.Tensor, anchors: torch.Tensor, k: int, offset: float) -> torch.Tensor:
     """The ``"moments"`` encoder's numbers ``(B, N, L, A, MOMENTS)`` of poses ``T (B, N, L, 4, 4)``
     (module docstring): per anchor ``a_i`` (``anchors (A, 3)``, in the pose's frame) the ``k``
-    points nearest to its world position ``t + R a_i`` (:meth:`CloudIndex.nearest_within`) within
-    ``offset``, as ``u = (R^T (p - t) - a_i) / offset``.
+    points nearest to its world position ``t + R a_i`` (:func:`anchor_lookup`) within ``offset``,
+    as ``u = (R^T (p - t) - a_i) / offset``."""
+    idx, _ = anchor_lookup(cloud, T, anchors, k, offset)
+    return moments_of(cloud.homogeneous, idx, T, anchors, offset)
+
+
+def moments_of(
+    points_h: torch.Tensor, idx: torch.Tensor, T: torch.Tensor, anchors: torch.Tensor, offset: float
+) -> torch.Tensor:
+    """:func:`patch_moments` from :func:`anchor_lookup`'s ``idx`` into ``points_h``
+    (:attr:`CloudIndex.homogeneous`).
 
     Computed with matrix products, which on a CPU cost a fraction of elementwise operations on
     ``(..., 3)`` tensors: each point enters homogeneous, ``[p, 1]`` (a point out of reach as the
-    zero row :attr:`CloudIndex.homogeneous` ends with), and ``[u, 1] = [p, 1] G`` with ``G =
-    [[R, 0], [-(t^T R + a_i^T), offset]] / offset``; then one product ``U^T U`` per anchor holds
-    every sum, ``[[sum u u^T, sum u], [sum u^T, n]]`` over the points in reach."""
+    zero row), and ``[u, 1] = [p, 1] G`` with ``G = [[R, 0], [-(t^T R + a_i^T), offset]] /
+    offset``; then one product ``U^T U`` per anchor holds every sum, ``[[sum u u^T, sum u], [sum
+    u^T, n]]`` over the points in reach."""
     B, N, L = T.shape[:3]
     A = anchors.shape[0]
-    P = cloud.points.shape[1]
+    k = idx.shape[-1]
     R, t = T[..., :3, :3], T[..., :3, 3]
-    world = t[..., None, :] + (R @ anchors.T).transpose(-1, -2)  # (B, N, L, A, 3)
-    k = min(k, P)
-    idx, within = cloud.nearest_within(world.reshape(B, N * L * A, 3), k, offset)  # (B, Q, k)
-    idx = torch.where(within, idx, P)  # out of reach: the zero row
-    p1 = torch.gather(cloud.homogeneous, 1, idx.reshape(B, -1, 1).expand(-1, -1, 4))  # (B, Q k, 4)
+    p1 = torch.gather(points_h, 1, idx.reshape(B, -1, 1).expand(-1, -1, 4))  # (B, Q k, 4)
     G = T.new_zeros(B, N, L, A, 4, 4)
     G[..., :3, :3] = (R / offset)[..., None, :, :]
     G[..., 3, :3] = -((t[..., None, :] @ R) + anchors) / offset
@@ -205,15 +231,19 @@ class PosePatchEncoder(nn.Module):
         nn.init.zeros_(self.out.bias)
 
     def forward(self, cloud: CloudIndex, T: torch.Tensor) -> torch.Tensor:
-        return self.project(self.inputs(cloud, T))
+        return self.project(self.inputs(cloud.homogeneous, *self.lookup(cloud, T), T))
 
-    def inputs(self, cloud: CloudIndex, T: torch.Tensor) -> torch.Tensor:
-        """``(B, N, L, F)``: what the patches give before the learned projection (the moments,
-        or the PointNet's per-anchor maxima), the part that looks points up in ``cloud``."""
+    def lookup(self, cloud: CloudIndex, T: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """:func:`anchor_lookup` of poses ``T`` with this encoder's anchors, points and reach."""
+        return anchor_lookup(cloud, T, self.anchors, self.points, self.offset)
+
+    def inputs(self, points_h: torch.Tensor, idx: torch.Tensor, within: torch.Tensor, T: torch.Tensor) -> torch.Tensor:
+        """``(B, N, L, F)``: what the patches found by :meth:`lookup` give before the learned
+        projection, the moments or the PointNet's per-anchor maxima."""
         if self.moments_in is not None:
-            return patch_moments(cloud, T, self.anchors, self.points, self.offset).flatten(-2)
+            return moments_of(points_h, idx, T, self.anchors, self.offset).flatten(-2)
         assert self.point_net is not None
-        local, mask = gather_patches(cloud, T, self.anchors, self.points, self.offset)
+        local, mask = local_patches(points_h, idx, within, T)
         A = mask.shape[-2]
         code = torch.eye(A, dtype=local.dtype, device=local.device)[:, None, :].expand(*local.shape[:-1], A)
         per_point = self.point_net(torch.cat((local / self.offset, code), dim=-1))
