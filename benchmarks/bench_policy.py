@@ -29,7 +29,10 @@ Run: ``.venv/bin/python benchmarks/bench_policy.py [--model DIR] [--threads 2] [
   before and after everything else.
 
 Weights: ``--model`` (default: the shipped model when present, else a fresh network of the
-default configuration; speed does not depend on the weights). Writes ``benchmarks/results/policy.json``.
+default configuration; speed does not depend on the weights). The scene (``--scene``): random
+points in a mug-on-rack layout (default), or a real one, held-out mug-on-rack scene 0 generated in
+the simulator, whose pose patches find more points near the poses (a costlier look-up). Writes
+``benchmarks/results/policy.json`` (``--out``).
 """
 
 from __future__ import annotations
@@ -88,6 +91,23 @@ def synthetic_inputs(B: int, P: int, cfg: PolicyConfig, gen: torch.Generator) ->
     )
 
 
+def heldout_inputs(policy: Any, seed: int) -> PolicyInputs:
+    """A real mug-on-rack scene: held-out scene ``seed`` generated into a scratch dataset (the
+    default cameras' cloud, 4096 points) and read back as the evaluator reads it."""
+    import tempfile
+
+    from comok.data.generate import generate
+    from comok.data.loader import ComokDataset, LoaderConfig, collate
+    from comok.policy.objective import inputs_from_batch
+
+    with tempfile.TemporaryDirectory() as tmp:
+        generate(TASK, "heldout", 1, Path(tmp) / "data", seed=seed, progress=False)
+        dataset = ComokDataset(
+            Path(tmp) / "data", LoaderConfig(splits=("heldout",), augment=None, s_max=policy.model.cfg.s_max)
+        )
+        return inputs_from_batch(collate([dataset[0]]), policy.texts)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--model", type=Path, default=None, help="model folder (default: shipped model)")
@@ -101,12 +121,21 @@ def main() -> None:
     parser.add_argument(
         "--rounds", type=int, default=5, help="rounds of the default sampling, each after a speed reading"
     )
+    parser.add_argument(
+        "--scene",
+        choices=("synthetic", "heldout"),
+        default="synthetic",
+        help="the sampled scene: random points in a mug-on-rack layout (default), or a generated held-out "
+        "mug-on-rack scene (needs the shipped model and the sim extra)",
+    )
+    parser.add_argument("--out", type=Path, default=RESULTS, help=f"results file (default {RESULTS})")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     gen = torch.Generator().manual_seed(0)
     speed_before = machine_speed()
 
     model_dir = args.model or (DEFAULT_MODEL if (DEFAULT_MODEL / "config.json").is_file() else None)
+    policy = None
     if model_dir is not None:
         from comok.policy.checkpoint import load_policy
 
@@ -114,6 +143,10 @@ def main() -> None:
         model, ranker = policy.model, policy.ranker
     else:
         model, ranker = ComokPolicy(PolicyConfig()), None
+    if args.scene == "heldout" and policy is None:
+        parser.error("--scene heldout needs a model folder (its text cache embeds the scene's sentences)")
+    # generated first, so that nothing of the simulator's work overlaps the timings
+    real = heldout_inputs(policy, 0) if args.scene == "heldout" else None
     cfg = model.cfg
     P = 4096
 
@@ -141,7 +174,7 @@ def main() -> None:
 
     # sampling latency
     model.eval()
-    one = synthetic_inputs(1, P, cfg, gen)
+    one = synthetic_inputs(1, P, cfg, gen) if real is None else real
     sampling = []
     # the default sampling of a mug-on-rack scene, every step count ranked by renoise, and the
     # default step count ranked by the last step
@@ -178,6 +211,7 @@ def main() -> None:
         "threads": args.threads,
         "commit": commit,
         "model": str(model_dir) if model_dir else "fresh default config",
+        "scene": args.scene,
         "parameters": sum(p.numel() for p in model.parameters()),
         "train_batch": args.batch,
         "train_step_s": step_s,
@@ -190,8 +224,8 @@ def main() -> None:
         "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
     }
     print(json.dumps(results, indent=1))
-    RESULTS.parent.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(RESULTS, json.dumps(results, indent=1) + "\n")
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(args.out, json.dumps(results, indent=1) + "\n")
 
 
 @torch.inference_mode()
