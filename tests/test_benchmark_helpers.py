@@ -84,3 +84,17 @@ def test_execution_summary_counts_searches_and_regrasps() -> None:
     assert head.endswith("| searched / reached / succeeded | regrasped / succeeded |")
     assert head.count("|") == rule.count("|") == row.count("|")
     assert row.endswith("| 2 / 1 / 1 | 1 / 0 |")
+
+
+def test_the_policy_benchmark_samples_a_real_held_out_scene() -> None:
+    """``--scene heldout``: a generated held-out mug-on-rack scene, read as the evaluator reads
+    it: one scene of 4096 points, a gripper stage of two frames then the mug's stage of three."""
+    from comok.policy.checkpoint import load_policy
+
+    bench = load("bench_policy")
+    x = bench.heldout_inputs(load_policy(bench.DEFAULT_MODEL), 0)
+    assert tuple(x.points.shape) == (1, 4096, 3) and bool(x.point_mask.all())
+    assert x.stage_mask[0].tolist()[:3] == [True, True, False]
+    assert x.is_gripper[0, :2].tolist() == [True, False]
+    assert x.frame_mask[0, :2].sum(-1).tolist() == [2, 3]
+    assert bool(x.manipulated[0, 1].any()) and bool(x.env[0, 1].any())  # the mug and the rack
