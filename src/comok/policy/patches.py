@@ -87,8 +87,8 @@ class CloudIndex:
 
     @functools.cached_property
     def homogeneous(self) -> torch.Tensor:
-        """``(B, P + 1, 4)``: the points as ``[p, 1]``, then a zero row (index ``P``), which
-        :func:`patch_moments` reads for the neighbours out of reach."""
+        """``(B, P + 1, 4)``: the points as ``[p, 1]``, then a zero row (index ``P``), where
+        :func:`anchor_lookup` points the neighbours out of reach."""
         B, P, _ = self.points.shape
         out = self.points.new_zeros(B, P + 1, 4)
         out[:, :P, :3] = self.points
@@ -166,7 +166,7 @@ def local_patches(
 
 
 MOMENT_ENTRIES = (12, 13, 14, 0, 1, 2, 5, 6, 10)
-"""Where :func:`patch_moments` finds the sums it reads in the flattened ``4 x 4`` moment matrix
+"""Where :func:`moments_of` finds the sums it reads in the flattened ``4 x 4`` moment matrix
 ``[[sum u u^T, sum u], [sum u^T, n]]``: ``sum u`` (row 3), then the upper triangle of ``sum u u^T``
 (xx, xy, xz, yy, yz, zz)."""
 
