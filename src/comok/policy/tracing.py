@@ -71,12 +71,15 @@ class NetworkTraces:
     def __init__(self) -> None:
         self.seen: Counter[tuple[Any, ...]] = Counter()
         self.traces: OrderedDict[tuple[Any, ...], Any] = OrderedDict()
+        # the model's parameters, listed once: a parameter replaced by a new object (which no
+        # comok code does; loading and optimizer steps write in place) would go unseen
+        self.params: list[torch.Tensor] | None = None
 
     def __deepcopy__(self, memo: dict[int, Any]) -> NetworkTraces:
         return NetworkTraces()  # a copied model (an EMA copy) traces its own weights
 
     def __getstate__(self) -> dict[str, Any]:
-        return {"seen": Counter(), "traces": OrderedDict()}
+        return {"seen": Counter(), "traces": OrderedDict(), "params": None}
 
     def run(
         self, model: ComokPolicy, args: tuple[torch.Tensor | None, ...], read_out: bool
@@ -88,9 +91,11 @@ class NetworkTraces:
             return None
         present = tuple(a is not None for a in args)
         inputs = tuple(a for a in args if a is not None)
-        params = list(model.parameters())
-        # in-place updates only raise versions, so the sum changes with any of them
-        weights = (params[0].data_ptr(), sum(p._version for p in params))
+        if self.params is None:  # walking the module tree costs 0.2 ms, the versions 0.01 ms
+            self.params = list(model.parameters())
+        # in-place updates only raise versions, so the sum changes with any of them; new storage
+        # (a move to another device) changes an address
+        weights = (sum(p.data_ptr() for p in self.params), sum(p._version for p in self.params))
         key = (tuple(tuple(t.shape) for t in inputs), present, read_out, inputs[0].dtype, inputs[0].device, weights)
         if key not in self.traces:
             if len(self.seen) > 1000:  # signatures seen rarely and never traced
